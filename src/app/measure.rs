@@ -251,23 +251,7 @@ pub fn run_with(
     log: &mut dyn FnMut(&str),
     open: impl FnOnce(&MeasureConfig) -> Result<Sources, MeasureError>,
 ) -> Result<Summary, MeasureError> {
-    if let Err(e) = check_out_dir(out) {
-        // Another run may be creating its session there right now: say so rather than that the
-        // directory is not a session (the lock file is already there, so this writes nothing).
-        if out.join(LOCK_FILE).is_file() {
-            drop(DirLock::acquire(out, "measure")?);
-        }
-        return Err(e);
-    }
-    std::fs::create_dir_all(out).map_err(|e| MeasureError::OutDir {
-        dir: out.display().to_string(),
-        message: format!("cannot create the session directory: {e}"),
-    })?;
-    // Held until the run returns: no second process reads or writes this session meanwhile.
-    let _lock = DirLock::acquire(out, "measure")?;
-    // Looked at again under the lock: another run may have changed it meanwhile.
-    check_out_dir(out)?;
-    let existing = prepare_session(config, out, log)?;
+    let (lock, existing) = lock_and_prepare(config, out, log)?;
     let mut summary = Summary {
         out: out.to_path_buf(),
         new_poses: 0,
@@ -294,26 +278,15 @@ pub fn run_with(
         Pacing::Live(clock) => clock.now(),
         Pacing::Recorded { .. } => Duration::ZERO,
     };
-    let machine = MeasurementMachine::new(
-        MeasurementOptions {
-            stillness: config.stillness().clone(),
-            max_poses: config.max_poses(),
-            joint_timeout: config.joints().timeout(),
-            dof: config.robot().dof(),
-        },
-        existing.poses,
-        existing.next_pose,
-        start,
-    )
-    .map_err(MeasureError::Machine)?;
-    let mut run = Run::new(config, out, log, machine)?;
+    let recording = Recording::new(config.clone(), out, lock, existing, start)?;
+    let mut run = Run::new(config, log, recording)?;
     let result = match sources.pacing.clone() {
         Pacing::Live(clock) => run.live(&mut sources, clock.as_ref()),
         Pacing::Recorded { fps } => run.recorded(&mut sources, fps),
     };
-    let counts = run.machine.counts().clone();
+    let counts = run.rec.machine.counts().clone();
     summary.new_poses = counts.new_poses;
-    summary.total_poses = run.machine.poses_in_session();
+    summary.total_poses = run.rec.machine.poses_in_session();
     summary.skipped_stops = counts.skipped_stops;
     summary.aborted_captures = counts.aborted_captures;
     summary.frames_without_world_rig = counts.frames_without_world_rig;
@@ -321,11 +294,37 @@ pub fn run_with(
     summary.joint_samples = counts.joint_samples;
     result?;
     summary.end = run
+        .rec
         .machine
         .ended()
         .cloned()
         .unwrap_or(EndReason::JointsEnded);
     Ok(summary)
+}
+
+/// Locks `out` for this process and creates or continues its session (see the module docs).
+fn lock_and_prepare(
+    config: &MeasureConfig,
+    out: &Path,
+    log: &mut dyn FnMut(&str),
+) -> Result<(DirLock, Existing), MeasureError> {
+    if let Err(e) = check_out_dir(out) {
+        // Another run may be creating its session there right now: say so rather than that the
+        // directory is not a session (the lock file is already there, so this writes nothing).
+        if out.join(LOCK_FILE).is_file() {
+            drop(DirLock::acquire(out, "measure")?);
+        }
+        return Err(e);
+    }
+    std::fs::create_dir_all(out).map_err(|e| MeasureError::OutDir {
+        dir: out.display().to_string(),
+        message: format!("cannot create the session directory: {e}"),
+    })?;
+    let lock = DirLock::acquire(out, "measure")?;
+    // Looked at again under the lock: another run may have changed it meanwhile.
+    check_out_dir(out)?;
+    let existing = prepare_session(config, out, log)?;
+    Ok((lock, existing))
 }
 
 /// The sources the config names, on the machine's monotonic clock (or a replay's own).
@@ -602,160 +601,92 @@ fn check_same_setup(config: &MeasureConfig, s: &Session) -> Result<(), String> {
 // ---------------------------------------------------------------------------------------------
 // The loop: IO only, every decision is the machine's
 
-struct Run<'a> {
-    config: &'a MeasureConfig,
-    out: &'a Path,
-    log: &'a mut dyn FnMut(&str),
+/// A session being recorded: the measurement machine and the session directory it writes,
+/// fed from outside. `cellwatch measure` feeds it from its own loop ([`run`]); `cellwatch run`
+/// from the appliance's loop during a field recalibration (its frames already detected).
+/// Holds the session's lock while it lives.
+pub struct Recording {
+    config: MeasureConfig,
+    out: PathBuf,
     machine: MeasurementMachine,
-    /// Detection and rig poses, built once (the one frame pipeline of `vision`).
-    pipeline: FramePipeline,
+    notes: Vec<String>,
+    _lock: DirLock,
 }
 
-impl<'a> Run<'a> {
+impl Recording {
+    /// Locks `out`, creates or continues its session (the stops it already holds are skipped)
+    /// and starts the machine at `start` on the caller's monotonic clock.
+    pub fn begin(config: MeasureConfig, out: &Path, start: Duration) -> Result<Recording, MeasureError> {
+        let mut notes = Vec::new();
+        let (lock, existing) = lock_and_prepare(&config, out, &mut |n| notes.push(n.to_string()))?;
+        let mut recording = Recording::new(config, out, lock, existing, start)?;
+        recording.notes = notes;
+        Ok(recording)
+    }
+
     fn new(
-        config: &'a MeasureConfig,
-        out: &'a Path,
-        log: &'a mut dyn FnMut(&str),
-        machine: MeasurementMachine,
-    ) -> Result<Self, MeasureError> {
-        let pipeline =
-            FramePipeline::new(*config.camera_model(), config.rigs()).map_err(|error| {
-                MeasureError::Vision {
-                    context: "frame pipeline".into(),
-                    error,
-                }
-            })?;
-        Ok(Run {
+        config: MeasureConfig,
+        out: &Path,
+        lock: DirLock,
+        existing: Existing,
+        start: Duration,
+    ) -> Result<Recording, MeasureError> {
+        let machine = MeasurementMachine::new(
+            MeasurementOptions {
+                stillness: config.stillness().clone(),
+                max_poses: config.max_poses(),
+                joint_timeout: config.joints().timeout(),
+                dof: config.robot().dof(),
+            },
+            existing.poses,
+            existing.next_pose,
+            start,
+        )
+        .map_err(MeasureError::Machine)?;
+        Ok(Recording {
             config,
-            out,
-            log,
+            out: out.to_path_buf(),
             machine,
-            pipeline,
+            notes: Vec::new(),
+            _lock: lock,
         })
     }
 
-    fn ended(&self) -> bool {
-        self.machine.ended().is_some()
+    pub fn dir(&self) -> &Path {
+        &self.out
     }
 
-    /// A live feed: drain the readings that arrived, then one frame.
-    fn live(&mut self, sources: &mut Sources, clock: &dyn Clock) -> Result<(), MeasureError> {
-        while !self.ended() {
-            self.drain_live(sources.joints.as_mut(), clock)?;
-            if self.ended() || !self.machine.wants_frame() {
-                continue;
-            }
-            self.frame(sources, clock.now())?;
-        }
-        Ok(())
+    /// Why the recording ended, once it has.
+    pub fn ended(&self) -> Option<&EndReason> {
+        self.machine.ended()
     }
 
-    fn drain_live(
-        &mut self,
-        joints: &mut dyn JointSource,
-        clock: &dyn Clock,
-    ) -> Result<(), MeasureError> {
-        let started = clock.now();
-        let mut got = 0usize;
-        loop {
-            if got > 0 && clock.now().saturating_sub(started) >= DRAIN_BUDGET {
-                return Ok(());
-            }
-            // Before the very first reading there is nothing to pair a frame with: wait.
-            let wait = if self.machine.wants_frame() {
-                DRAIN_WAIT
-            } else {
-                POLL_WAIT
-            };
-            match joints.next_sample(wait) {
-                Ok(NextSample::Sample(s)) => {
-                    got += 1;
-                    self.on_sample(clock.now(), &s)?;
-                    if self.ended() {
-                        return Ok(());
-                    }
-                }
-                Ok(NextSample::Timeout) => {
-                    if got > 0 {
-                        return Ok(());
-                    }
-                    let rejected = joints.rejections().map_or(0, |r| r.count);
-                    let actions = self
-                        .machine
-                        .on_no_reading(clock.now(), rejected)
-                        .map_err(|e| self.silence_error(e, joints))?;
-                    self.act(actions, None)?;
-                    if self.ended() || self.machine.wants_frame() {
-                        return Ok(());
-                    }
-                }
-                Ok(NextSample::Ended) => {
-                    let actions = self.machine.on_source_end(EndReason::JointsEnded);
-                    return self.act(actions, None);
-                }
-                // RTDE has no "end of stream": a controller that closes the connection between
-                // packages has finished (the robot program ended). Closing mid-package is a
-                // broken peer and stays an error.
-                Err(JointError::Closed {
-                    peer,
-                    mid_package: false,
-                    ..
-                }) => {
-                    let actions = self.machine.on_source_end(EndReason::PeerClosed(peer));
-                    return self.act(actions, None);
-                }
-                Err(e) => return Err(self.joints_err(e)),
-            }
-        }
+    /// Whether a frame now would be used (a stop is being captured or watched for).
+    pub fn wants_frame(&self) -> bool {
+        self.machine.wants_frame()
     }
 
-    /// A recording: the samples up to the next frame's time on its clock, then that frame.
-    fn recorded(&mut self, sources: &mut Sources, fps: f64) -> Result<(), MeasureError> {
-        let clock = Arc::new(RecordingClock::new(fps));
-        let mut pending: Option<JointSample> = None;
-        let mut t0: Option<f64> = None;
-        while !self.ended() {
-            let frame_ts = t0.map(|t| t + clock.now().as_secs_f64());
-            loop {
-                let s = match pending.take() {
-                    Some(s) => s,
-                    None => match sources
-                        .joints
-                        .next_sample(POLL_WAIT)
-                        .map_err(|e| self.joints_err(e))?
-                    {
-                        NextSample::Sample(s) => s,
-                        NextSample::Ended => {
-                            let actions = self.machine.on_source_end(EndReason::JointsEnded);
-                            return self.act(actions, None);
-                        }
-                        NextSample::Timeout => {
-                            return Err(MeasureError::JointsSilent {
-                                source_name: self.config.joints().source().describe(),
-                                message: "a recording waited for its next sample; a recording \
-                                          has every sample at once"
-                                    .into(),
-                            })
-                        }
-                    },
-                };
-                let first = *t0.get_or_insert(s.ts_s);
-                if s.ts_s > frame_ts.unwrap_or(first) && self.machine.wants_frame() {
-                    pending = Some(s);
-                    break;
-                }
-                self.on_sample(clock.now(), &s)?;
-                if self.ended() {
-                    return Ok(());
-                }
-            }
-            self.frame(sources, clock.now())?;
-            clock.advance_frame();
-        }
-        Ok(())
+    pub fn poses_in_session(&self) -> usize {
+        self.machine.poses_in_session()
     }
 
-    fn on_sample(&mut self, now: Duration, s: &JointSample) -> Result<(), MeasureError> {
+    /// Poses stored by this recording.
+    pub fn new_poses(&self) -> usize {
+        self.machine.counts().new_poses
+    }
+
+    /// The latest joint reading, rad.
+    pub fn latest_q(&self) -> Option<&[f64]> {
+        self.machine.latest_q()
+    }
+
+    /// Lines for the log since the last call (poses stored, resuming, abandoned captures).
+    pub fn take_notes(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.notes)
+    }
+
+    /// One joint reading at `now` on the caller's monotonic clock.
+    pub fn on_sample(&mut self, now: Duration, s: &JointSample) -> Result<(), MeasureError> {
         let actions = self.machine.on_joints(now, s).map_err(|e| match e {
             // An MQTT feed's joint count is only known at its first sample: still the config's
             // mismatch with the robot, so bad input naming the key.
@@ -776,44 +707,33 @@ impl<'a> Run<'a> {
         self.act(actions, None)
     }
 
-    /// One frame from the camera, paired with the latest joint reading.
-    fn frame(&mut self, sources: &mut Sources, now: Duration) -> Result<(), MeasureError> {
-        if let (Some(state), Some(q)) = (&sources.joint_state, self.machine.latest_q()) {
-            state.set(q);
-        }
-        let next =
-            sources
-                .camera
-                .next_frame()
-                .map_err(|e| match self.config.camera().source() {
-                    CameraSource::Images(_) => MeasureError::BadFrame(e),
-                    _ => MeasureError::Capture(e),
-                })?;
-        let Some(frame) = next else {
-            let actions = self.machine.on_source_end(EndReason::CameraEnded);
-            return self.act(actions, None);
-        };
-        // The pipeline's size check is the one check; a frame of another size means the
-        // intrinsics do not belong to this camera, a config error.
-        let observation = self
-            .pipeline
-            .process(&frame.image)
-            .map_err(|error| match error {
-                error @ VisionError::ImageSize { .. } => self
-                    .config
-                    .key_error("[camera] intrinsics", format!("{}: {error}", frame.origin))
-                    .into(),
-                error => MeasureError::Vision {
-                    context: frame.origin.clone(),
-                    error,
-                },
-            })?;
-        let tool = observation
-            .pose_of(self.config.tool_rig_index())
-            .map(|p| p.camera_from_rig);
-        let world_seen = observation.pose_of(self.config.world_rig_index()).is_some();
-        let actions = self.machine.on_frame(now, tool.as_ref(), world_seen);
+    /// One frame and what its detection found: the tool rig's camera_from_tool, and whether
+    /// the world rig was seen.
+    pub fn on_frame(
+        &mut self,
+        now: Duration,
+        frame: &Frame,
+        camera_from_tool: Option<&crate::geometry::Pose>,
+        world_seen: bool,
+    ) -> Result<(), MeasureError> {
+        let actions = self.machine.on_frame(now, camera_from_tool, world_seen);
         self.act(actions, Some(frame))
+    }
+
+    /// No reading came within the wait; `rejected` payloads the source refused so far.
+    /// A silence that is not the end of the path is `MeasureError::Machine(Silent)`.
+    pub fn on_no_reading(&mut self, now: Duration, rejected: u64) -> Result<(), MeasureError> {
+        let actions = self
+            .machine
+            .on_no_reading(now, rejected)
+            .map_err(MeasureError::Machine)?;
+        self.act(actions, None)
+    }
+
+    /// The joint feed or the camera ended.
+    pub fn on_source_end(&mut self, reason: EndReason) -> Result<(), MeasureError> {
+        let actions = self.machine.on_source_end(reason);
+        self.act(actions, None)
     }
 
     /// Carries out the machine's actions; `frame` is the frame just passed in, if any.
@@ -854,9 +774,9 @@ impl<'a> Run<'a> {
                             q_rad: &q_rad,
                         })
                         .collect();
-                    session::append_pose(self.out, &rows)?;
+                    session::append_pose(&self.out, &rows)?;
                 }
-                Action::Note(note) => (self.log)(&note.to_string()),
+                Action::Note(note) => self.notes.push(note.to_string()),
                 Action::End(_) => {}
             }
         }
@@ -869,11 +789,204 @@ impl<'a> Run<'a> {
             error,
         }
     }
+}
+
+struct Run<'a> {
+    config: &'a MeasureConfig,
+    log: &'a mut dyn FnMut(&str),
+    rec: Recording,
+    /// Detection and rig poses, built once (the one frame pipeline of `vision`).
+    pipeline: FramePipeline,
+}
+
+impl<'a> Run<'a> {
+    fn new(
+        config: &'a MeasureConfig,
+        log: &'a mut dyn FnMut(&str),
+        rec: Recording,
+    ) -> Result<Self, MeasureError> {
+        let pipeline =
+            FramePipeline::new(*config.camera_model(), config.rigs()).map_err(|error| {
+                MeasureError::Vision {
+                    context: "frame pipeline".into(),
+                    error,
+                }
+            })?;
+        Ok(Run {
+            config,
+            log,
+            rec,
+            pipeline,
+        })
+    }
+
+    fn ended(&self) -> bool {
+        self.rec.ended().is_some()
+    }
+
+    /// The recording's notes to the log.
+    fn flush_notes(&mut self) {
+        for note in self.rec.take_notes() {
+            (self.log)(&note);
+        }
+    }
+
+    /// A live feed: drain the readings that arrived, then one frame.
+    fn live(&mut self, sources: &mut Sources, clock: &dyn Clock) -> Result<(), MeasureError> {
+        while !self.ended() {
+            self.drain_live(sources.joints.as_mut(), clock)?;
+            self.flush_notes();
+            if self.ended() || !self.rec.wants_frame() {
+                continue;
+            }
+            self.frame(sources, clock.now())?;
+            self.flush_notes();
+        }
+        Ok(())
+    }
+
+    fn drain_live(
+        &mut self,
+        joints: &mut dyn JointSource,
+        clock: &dyn Clock,
+    ) -> Result<(), MeasureError> {
+        let started = clock.now();
+        let mut got = 0usize;
+        loop {
+            if got > 0 && clock.now().saturating_sub(started) >= DRAIN_BUDGET {
+                return Ok(());
+            }
+            // Before the very first reading there is nothing to pair a frame with: wait.
+            let wait = if self.rec.wants_frame() {
+                DRAIN_WAIT
+            } else {
+                POLL_WAIT
+            };
+            match joints.next_sample(wait) {
+                Ok(NextSample::Sample(s)) => {
+                    got += 1;
+                    self.rec.on_sample(clock.now(), &s)?;
+                    if self.ended() {
+                        return Ok(());
+                    }
+                }
+                Ok(NextSample::Timeout) => {
+                    if got > 0 {
+                        return Ok(());
+                    }
+                    let rejected = joints.rejections().map_or(0, |r| r.count);
+                    self.rec
+                        .on_no_reading(clock.now(), rejected)
+                        .map_err(|e| self.silence_error(e, joints))?;
+                    if self.ended() || self.rec.wants_frame() {
+                        return Ok(());
+                    }
+                }
+                Ok(NextSample::Ended) => return self.rec.on_source_end(EndReason::JointsEnded),
+                // RTDE has no "end of stream": a controller that closes the connection between
+                // packages has finished (the robot program ended). Closing mid-package is a
+                // broken peer and stays an error.
+                Err(JointError::Closed {
+                    peer,
+                    mid_package: false,
+                    ..
+                }) => return self.rec.on_source_end(EndReason::PeerClosed(peer)),
+                Err(e) => return Err(self.rec.joints_err(e)),
+            }
+        }
+    }
+
+    /// A recording: the samples up to the next frame's time on its clock, then that frame.
+    fn recorded(&mut self, sources: &mut Sources, fps: f64) -> Result<(), MeasureError> {
+        let clock = Arc::new(RecordingClock::new(fps));
+        let mut pending: Option<JointSample> = None;
+        let mut t0: Option<f64> = None;
+        while !self.ended() {
+            let frame_ts = t0.map(|t| t + clock.now().as_secs_f64());
+            loop {
+                let s = match pending.take() {
+                    Some(s) => s,
+                    None => match sources
+                        .joints
+                        .next_sample(POLL_WAIT)
+                        .map_err(|e| self.rec.joints_err(e))?
+                    {
+                        NextSample::Sample(s) => s,
+                        NextSample::Ended => {
+                            self.rec.on_source_end(EndReason::JointsEnded)?;
+                            self.flush_notes();
+                            return Ok(());
+                        }
+                        NextSample::Timeout => {
+                            return Err(MeasureError::JointsSilent {
+                                source_name: self.config.joints().source().describe(),
+                                message: "a recording waited for its next sample; a recording \
+                                          has every sample at once"
+                                    .into(),
+                            })
+                        }
+                    },
+                };
+                let first = *t0.get_or_insert(s.ts_s);
+                if s.ts_s > frame_ts.unwrap_or(first) && self.rec.wants_frame() {
+                    pending = Some(s);
+                    break;
+                }
+                self.rec.on_sample(clock.now(), &s)?;
+                self.flush_notes();
+                if self.ended() {
+                    return Ok(());
+                }
+            }
+            self.frame(sources, clock.now())?;
+            self.flush_notes();
+            clock.advance_frame();
+        }
+        Ok(())
+    }
+
+    /// One frame from the camera, paired with the latest joint reading.
+    fn frame(&mut self, sources: &mut Sources, now: Duration) -> Result<(), MeasureError> {
+        if let (Some(state), Some(q)) = (&sources.joint_state, self.rec.latest_q()) {
+            state.set(q);
+        }
+        let next =
+            sources
+                .camera
+                .next_frame()
+                .map_err(|e| match self.config.camera().source() {
+                    CameraSource::Images(_) => MeasureError::BadFrame(e),
+                    _ => MeasureError::Capture(e),
+                })?;
+        let Some(frame) = next else {
+            return self.rec.on_source_end(EndReason::CameraEnded);
+        };
+        // The pipeline's size check is the one check; a frame of another size means the
+        // intrinsics do not belong to this camera, a config error.
+        let observation = self
+            .pipeline
+            .process(&frame.image)
+            .map_err(|error| match error {
+                error @ VisionError::ImageSize { .. } => self
+                    .config
+                    .key_error("[camera] intrinsics", format!("{}: {error}", frame.origin))
+                    .into(),
+                error => MeasureError::Vision {
+                    context: frame.origin.clone(),
+                    error,
+                },
+            })?;
+        let tool = observation
+            .pose_of(self.config.tool_rig_index())
+            .map(|p| p.camera_from_rig);
+        let world_seen = observation.pose_of(self.config.world_rig_index()).is_some();
+        self.rec.on_frame(now, frame, tool.as_ref(), world_seen)
+    }
 
     /// A silence that is not the end of the path, with the source's rejections when it has any.
-    fn silence_error(&self, e: MeasurementError, joints: &dyn JointSource) -> MeasureError {
-        let MeasurementError::Silent { .. } = e else {
-            return MeasureError::Machine(e);
+    fn silence_error(&self, e: MeasureError, joints: &dyn JointSource) -> MeasureError {
+        let MeasureError::Machine(e @ MeasurementError::Silent { .. }) = e else {
+            return e;
         };
         let mut message = e.to_string();
         if let Some(r) = joints.rejections() {

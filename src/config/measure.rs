@@ -77,7 +77,7 @@ struct RawMeasureFile {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RawProtocol {
+pub struct RawProtocol {
     qd_threshold_rad_s: Option<f64>,
     settle_s: Option<f64>,
     frames_per_pose: Option<Spanned<i64>>,
@@ -155,6 +155,33 @@ impl MeasureConfig {
         })
     }
 
+    /// The measurement a field recalibration records (`cellwatch run`'s robot half): the run
+    /// config's file (for its errors), robot, camera, rigs, joint feed and stillness options;
+    /// no `max_poses` (the path ends the recording).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn for_recalibration(
+        file: ConfigFile,
+        robot: RobotModel,
+        camera: CameraConfig,
+        rigs: RigSet,
+        world_rig: usize,
+        tool_rig: usize,
+        joints: JointsConfig,
+        stillness: StillnessOptions,
+    ) -> MeasureConfig {
+        MeasureConfig {
+            file,
+            robot,
+            camera,
+            rigs,
+            world_rig,
+            tool_rig,
+            joints,
+            stillness,
+            max_poses: None,
+        }
+    }
+
     pub fn path(&self) -> &Path {
         self.file.path()
     }
@@ -216,7 +243,10 @@ impl MeasureConfig {
 }
 
 /// `[protocol]` into stillness options (defaults for what is not given).
-fn protocol(cfg: &ConfigFile, raw: Option<&RawProtocol>) -> Result<StillnessOptions, ConfigError> {
+pub(super) fn protocol(
+    cfg: &ConfigFile,
+    raw: Option<&RawProtocol>,
+) -> Result<StillnessOptions, ConfigError> {
     let mut o = StillnessOptions::default();
     if let Some(p) = raw {
         let set = |v: Option<f64>, target: &mut f64| {

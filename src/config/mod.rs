@@ -18,6 +18,7 @@
 //! check them. Must not touch: sockets, cameras, sessions, the measurement itself.
 
 pub mod measure;
+pub mod robot_cell;
 pub mod run;
 pub mod sections;
 

@@ -67,9 +67,11 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use toml::Spanned;
 
+use super::measure::RawProtocol;
+use super::robot_cell::{robot_setup, RawGate, RawRobotHalf, RobotSetup};
 use super::sections::{
-    self, ButtonConfig, CameraConfig, LedConfig, RawBoardRef, RawButton, RawCamera, RawLed,
-    RawValue, RigSet,
+    self, ButtonConfig, CameraConfig, LedConfig, RawBoardRef, RawButton, RawCamera, RawJoints,
+    RawLed, RawValue, RigSet,
 };
 use super::{ConfigError, ConfigFile};
 use crate::joints::dashboard::DASHBOARD_PORT;
@@ -92,6 +94,10 @@ struct RawRunFile {
     mqtt: Option<RawMqtt>,
     monitor: Option<RawMonitor>,
     robot: Option<RawRunRobot>,
+    tool: Option<RawBoardRef>,
+    joints: Option<RawJoints>,
+    protocol: Option<RawProtocol>,
+    gate: Option<RawGate>,
     button: Option<RawButton>,
     led: Option<RawLed>,
 }
@@ -103,6 +109,14 @@ struct RawRunRobot {
     program: Option<RawValue>,
     dashboard_port: Option<RawValue>,
     calibration: Option<RawValue>,
+    // The robot half (`config::robot_cell`).
+    name: Option<String>,
+    model: Option<Spanned<String>>,
+    mdh: Option<Spanned<Vec<Vec<f64>>>>,
+    threshold_mm: Option<Spanned<f64>>,
+    threshold_deg: Option<Spanned<f64>>,
+    motion_timeout_s: Option<Spanned<f64>>,
+    recording_timeout_s: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -234,6 +248,9 @@ pub struct RunConfig {
     pub button: Option<ButtonConfig>,
     /// `[led]`; `None`: no LED.
     pub led: Option<LedConfig>,
+    /// The robot half (`[joints]`, the robot's model, `[tool]`, `[protocol]`, `[gate]`):
+    /// the robot watched and recalibrated; `None` without `[joints]`.
+    pub robot: Option<RobotSetup>,
 }
 
 fn valid_topic_level(s: &str) -> bool {
@@ -360,6 +377,43 @@ impl RunConfig {
             stats_interval_s,
         } = monitor(&cfg, raw.monitor.as_ref())?;
         let ur_program = ur_program(&cfg, raw.robot.as_ref())?;
+        let half = RawRobotHalf {
+            name: raw.robot.as_ref().and_then(|r| r.name.as_ref()),
+            model: raw.robot.as_ref().and_then(|r| r.model.as_ref()),
+            mdh: raw.robot.as_ref().and_then(|r| r.mdh.as_ref()),
+            threshold_mm: raw.robot.as_ref().and_then(|r| r.threshold_mm.as_ref()),
+            threshold_deg: raw.robot.as_ref().and_then(|r| r.threshold_deg.as_ref()),
+            motion_timeout_s: raw.robot.as_ref().and_then(|r| r.motion_timeout_s.as_ref()),
+            recording_timeout_s: raw.robot.as_ref().and_then(|r| r.recording_timeout_s.as_ref()),
+        };
+        let robot = robot_setup(
+            &cfg,
+            &half,
+            raw.tool.as_ref(),
+            raw.joints.as_ref(),
+            raw.protocol.as_ref(),
+            raw.gate.as_ref(),
+            &rigs,
+            world_rig,
+        )?;
+        if let (Some(p), None) = (&ur_program, &robot) {
+            return Err(cfg.key_error(
+                "[robot] program",
+                format!(
+                    "\"{}\" needs the robot's joint feed to record the path: add [joints] with \
+                     source = \"rtde:HOST\", [robot] model and [tool] board",
+                    p.program
+                ),
+            ));
+        }
+        if let Some(r) = &robot {
+            if components.iter().any(|c| c.rig_index == r.tool_rig) {
+                return Err(cfg.key_error(
+                    "[tool] board",
+                    "the tool rig moves with the robot: it cannot be a [[component]]",
+                ));
+            }
+        }
         let calibration_file = calibration_file(&cfg, raw.robot.as_ref())?;
         let button = sections::button(&cfg, raw.button.as_ref())?;
         let led = sections::led(&cfg, raw.led.as_ref(), button.as_ref())?;
@@ -382,7 +436,23 @@ impl RunConfig {
             calibration_file,
             button,
             led,
+            robot,
         })
+    }
+
+    /// The measurement a field recalibration records, when the robot half is configured.
+    pub fn recording_config(&self) -> Option<crate::config::MeasureConfig> {
+        let r = self.robot.as_ref()?;
+        Some(crate::config::MeasureConfig::for_recalibration(
+            self.file.clone(),
+            r.model.clone(),
+            self.camera.clone(),
+            self.rigs.clone(),
+            self.world_rig,
+            r.tool_rig,
+            r.joints.clone(),
+            r.stillness.clone(),
+        ))
     }
 
     /// What the config resolved to, for `check-config`.

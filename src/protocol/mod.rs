@@ -14,6 +14,7 @@
 
 pub mod measurement;
 pub mod recalibration;
+pub mod robot_stops;
 pub mod stillness;
 
 use crate::limits::compact;

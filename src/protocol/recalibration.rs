@@ -55,6 +55,9 @@ pub struct RecalibrationOptions {
     pub motion_timeout_s: f64,
     /// The whole recording must be over within this, s (default 1800).
     pub recording_timeout_s: f64,
+    /// Without a program: the path is over once the robot has not moved for this long after
+    /// at least one pose was stored, s (default 30).
+    pub path_end_s: f64,
 }
 
 impl Default for RecalibrationOptions {
@@ -64,6 +67,7 @@ impl Default for RecalibrationOptions {
             program: None,
             motion_timeout_s: 300.0,
             recording_timeout_s: 1800.0,
+            path_end_s: 30.0,
         }
     }
 }
@@ -84,6 +88,8 @@ pub enum Phase {
     Recording {
         since_s: f64,
         poses: usize,
+        /// When the joints last said the robot moved, s.
+        last_motion_s: f64,
     },
     /// The session is being solved and gated.
     Solving {
@@ -198,6 +204,7 @@ impl RecalibrationMachine {
         for (field, v) in [
             ("motion_timeout_s", options.motion_timeout_s),
             ("recording_timeout_s", options.recording_timeout_s),
+            ("path_end_s", options.path_end_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(OptionsError {
@@ -265,6 +272,7 @@ impl RecalibrationMachine {
                     self.phase = Phase::Recording {
                         since_s: now_s,
                         poses: 0,
+                        last_motion_s: now_s,
                     };
                     out.push(Action::BeginRecording);
                 }
@@ -282,15 +290,18 @@ impl RecalibrationMachine {
                     self.solve_or_fail(now_s, poses, "the robot program ended", &mut out);
                 }
             }
-            Input::RobotMoving => {
-                if let Phase::WaitingForMotion { .. } = self.phase {
+            Input::RobotMoving => match &mut self.phase {
+                Phase::WaitingForMotion { .. } => {
                     self.phase = Phase::Recording {
                         since_s: now_s,
                         poses: 0,
+                        last_motion_s: now_s,
                     };
                     out.push(Action::BeginRecording);
                 }
-            }
+                Phase::Recording { last_motion_s, .. } => *last_motion_s = now_s,
+                _ => {}
+            },
             Input::PoseStored { poses: n } => {
                 if let Phase::Recording { poses, .. } = &mut self.phase {
                     *poses = n;
@@ -392,7 +403,20 @@ impl RecalibrationMachine {
                 );
                 self.fail(reason, out);
             }
-            Phase::Recording { since_s, poses }
+            Phase::Recording {
+                poses,
+                last_motion_s,
+                ..
+            } if !self.program_playing
+                && self.options.program.is_none()
+                && poses > 0
+                && now_s - last_motion_s >= self.options.path_end_s =>
+            {
+                out.push(Action::EndRecording);
+                let why = format!("the robot stood still for {} s", self.options.path_end_s);
+                self.solve_or_fail(now_s, poses, &why, out);
+            }
+            Phase::Recording { since_s, poses, .. }
                 if now_s - since_s >= self.options.recording_timeout_s =>
             {
                 let reason = format!(
@@ -491,7 +515,8 @@ mod tests {
             m.phase(),
             &Phase::Recording {
                 since_s: 1.0,
-                poses: 12
+                poses: 12,
+                last_motion_s: 1.0,
             }
         );
         assert_eq!(
@@ -581,6 +606,8 @@ mod tests {
         m.on(400.0, Input::Start(Trigger::Button));
         m.on(401.0, Input::RobotMoving);
         m.on(500.0, Input::PoseStored { poses: 4 });
+        // Still moving near the end: the path is not over, it took too long.
+        m.on(2190.0, Input::RobotMoving);
         let a = m.on(2201.0, Input::Tick);
         assert_eq!(a[0], Action::EndRecording);
         assert!(failed(&a).unwrap().contains("4 poses stored"));
@@ -616,6 +643,25 @@ mod tests {
             assert!(m.on(0.0, input.clone()).is_empty(), "{input:?}");
             assert_eq!(m.phase(), &Phase::Idle);
         }
+    }
+
+    #[test]
+    fn without_a_program_the_path_ends_when_the_robot_stands_still() {
+        let mut m = machine(true, None);
+        m.on(0.0, Input::Start(Trigger::Button));
+        m.on(1.0, Input::RobotMoving);
+        // Still before any pose: not the end (the robot may be settling at its first stop).
+        assert!(m.on(40.0, Input::Tick).is_empty());
+        m.on(41.0, Input::PoseStored { poses: 1 });
+        m.on(50.0, Input::RobotMoving);
+        assert!(m.on(79.0, Input::Tick).is_empty());
+        assert_eq!(m.on(80.0, Input::Tick), [Action::EndRecording, Action::Solve]);
+        // With a program the program's end ends the path, however long the robot stands.
+        let mut m = machine(true, Some("p.urp"));
+        m.on(0.0, Input::Start(Trigger::Button));
+        m.on(1.0, Input::ProgramStarted);
+        m.on(2.0, Input::PoseStored { poses: 3 });
+        assert!(m.on(100.0, Input::Tick).is_empty());
     }
 
     #[test]

@@ -12,7 +12,7 @@
 pub mod discovery;
 pub mod requests;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::monitor::robot_watch::RobotState;
 use crate::monitor::{ComponentState, MonitorEvent};
@@ -176,6 +176,24 @@ pub struct EventPayload {
     /// recalibration rebaselined, the alarms an `acknowledged` acknowledged.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub components: Option<Vec<String>>,
+    /// For `recalibrated` with a robot (extension): the calibration now in force against the
+    /// one before it ([`CalibrationChange`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationChange>,
+}
+
+/// What a field recalibration changed: the new calibration's id, the one it replaced, and how
+/// far the base (world_from_base) and the tool (flange_from_tool) moved between the two.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CalibrationChange {
+    pub id: String,
+    pub previous_id: Option<String>,
+    pub base_change_mm: Option<f64>,
+    pub base_change_deg: Option<f64>,
+    pub tool_change_mm: Option<f64>,
+    pub tool_change_deg: Option<f64>,
+    /// The new calibration's held-out rms, mm, when it has one.
+    pub held_out_rms_mm: Option<f64>,
 }
 
 impl EventPayload {
@@ -197,6 +215,7 @@ impl EventPayload {
             ts: rfc3339(unix_s),
             reason: None,
             components: None,
+            calibration: None,
         }
     }
 
@@ -213,6 +232,7 @@ impl EventPayload {
             ts: rfc3339(unix_s),
             reason: None,
             components: None,
+            calibration: None,
         }
     }
 
@@ -228,6 +248,7 @@ impl EventPayload {
             ts: rfc3339(unix_s),
             reason: None,
             components: None,
+            calibration: None,
         }
     }
 }
