@@ -33,13 +33,14 @@ use crate::monitor::{
 };
 use crate::mqtt::link::{LinkEvent, MqttLink};
 use crate::protocol::recalibration::{
-    Action as RecalibrationAction, Input as RecalibrationInput, Outcome as RecalibrationOutcome,
-    RecalibrationMachine, RecalibrationOptions, Trigger,
+    Action as RecalibrationAction, Input as RecalibrationInput, OptionsError,
+    Outcome as RecalibrationOutcome, RecalibrationMachine, RecalibrationOptions, SolveOutcome,
+    Trigger,
 };
 use crate::publish::discovery::discovery_messages;
 use crate::publish::requests::{parse_request, CommandAuth, Request};
 use crate::publish::{
-    rfc3339, ComponentStatePayload, EventPayload, InfoPayload, ResponsePayload, RobotStatePayload,
+    rfc3339, CalibrationChange, ComponentStatePayload, EventPayload, InfoPayload, ResponsePayload, RobotStatePayload,
     StatePayload, Topics,
 };
 use crate::store::calibration::{CalibrationRecord, CalibrationStore};
@@ -65,6 +66,8 @@ pub struct ApplianceOptions {
     /// Watch the robot base (a joint feed is configured); it is watched while a calibration is
     /// in force.
     pub robot_watch: Option<RobotWatchOptions>,
+    /// What a field recalibration does (with a robot: record, solve, gate, install).
+    pub recalibration: RecalibrationOptions,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -77,6 +80,8 @@ pub enum ApplianceError {
     Monitor(#[from] crate::monitor::MonitorError),
     #[error(transparent)]
     RobotWatch(#[from] RobotWatchError),
+    #[error(transparent)]
+    Recalibration(#[from] OptionsError),
 }
 
 /// A pose as stored and published: translation (mm) and unit quaternion (w, x, y, z).
@@ -172,6 +177,13 @@ pub struct Appliance {
     recalibration: RecalibrationMachine,
     /// How the last recalibration ended (succeeded?) and when, s on the monitor's clock.
     last_recalibration: Option<(bool, f64)>,
+    /// The recalibration's actions on the robot (program, recording, solve), carried out by
+    /// the loop's robot room (`app::robot_cell`), which answers with inputs.
+    robot_actions: Vec<RecalibrationAction>,
+    /// The solved calibration that passed the gate, until the machine says to install it.
+    pending_install: Option<CalibrationRecord>,
+    /// What the last install changed, or why it failed, for the report that follows it.
+    install_outcome: Option<Result<CalibrationChange, String>>,
     /// The alarms (moved or missing components, a moved robot) the button acknowledged; a new
     /// alarm shows on the LED again.
     acknowledged: Vec<String>,
@@ -284,6 +296,7 @@ impl Appliance {
             ));
         }
         let n = options.components.len();
+        let recalibration = RecalibrationMachine::new(options.recalibration.clone())?;
         Ok(Appliance {
             topics: Topics::new(&options.prefix, &options.device_id),
             options,
@@ -302,11 +315,11 @@ impl Appliance {
             calibrations,
             calibration,
             robot,
-            // The robot's recording and solve on the box are not wired yet: a field
-            // recalibration rebaselines.
-            recalibration: RecalibrationMachine::new(RecalibrationOptions::default())
-                .expect("the default recalibration options are valid"),
+            recalibration,
             last_recalibration: None,
+            robot_actions: Vec::new(),
+            pending_install: None,
+            install_outcome: None,
             acknowledged: Vec::new(),
             notes,
         })
@@ -419,6 +432,11 @@ impl Appliance {
         let Some(watch) = self.robot.as_mut() else {
             return Ok(None);
         };
+        // While the robot runs its calibration path the calibration in force may be the one
+        // being replaced (the base was moved on purpose): not watched.
+        if self.recalibration.is_busy() {
+            return Ok(None);
+        }
         let event = watch.on_stop(base_from_flange, world_from_tool);
         let state = *watch.state();
         if let Some(e) = event {
@@ -493,6 +511,50 @@ impl Appliance {
         )
     }
 
+    /// What the robot room saw (the program started or stopped, the robot moved, a pose was
+    /// stored, the recording ended or failed).
+    pub fn recalibration_input(
+        &mut self,
+        input: RecalibrationInput,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        self.step_recalibration(input, "recalibrate", monitor_s, unix_s)
+    }
+
+    /// The solve and gate of the recorded session: a calibration that passed (put in force
+    /// when the machine says so), or why it failed.
+    pub fn recalibration_solved(
+        &mut self,
+        result: Result<CalibrationRecord, String>,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        let outcome = match result {
+            Ok(record) => {
+                self.pending_install = Some(record);
+                SolveOutcome::Passed
+            }
+            Err(reason) => SolveOutcome::Failed(reason),
+        };
+        self.step_recalibration(
+            RecalibrationInput::Solved(outcome),
+            "recalibrate",
+            monitor_s,
+            unix_s,
+        )
+    }
+
+    /// The recalibration's robot actions since the last call, for the robot room.
+    pub fn take_robot_actions(&mut self) -> Vec<RecalibrationAction> {
+        std::mem::take(&mut self.robot_actions)
+    }
+
+    /// Where the recalibration stands.
+    pub fn recalibration_phase(&self) -> &crate::protocol::recalibration::Phase {
+        self.recalibration.phase()
+    }
+
     /// Lets time pass for the recalibration (its timeouts).
     pub fn recalibration_tick(
         &mut self,
@@ -513,6 +575,11 @@ impl Appliance {
     ) -> Result<(), ApplianceError> {
         let actions = self.recalibration.on(monitor_s, input);
         self.carry_out(actions, command, monitor_s, unix_s)
+    }
+
+    /// A line for the log.
+    pub fn note_info(&mut self, message: String) {
+        self.notes.push((NoteLevel::Info, message));
     }
 
     /// A warning for the log (e.g. from the button or LED).
@@ -637,11 +704,36 @@ impl Appliance {
                         self.publish_component_state(i, unix_s, monitor_s);
                     }
                 }
+                RecalibrationAction::Install => {
+                    let outcome = match self.pending_install.take() {
+                        None => Err("no solved calibration to install".to_string()),
+                        Some(record) => {
+                            let previous = self.calibration.clone();
+                            match self.install_calibration(record) {
+                                Ok(_) => Ok(self.change_against(previous.as_ref())),
+                                Err(e) => Err(format!(
+                                    "the new calibration could not be stored ({e}); the old \
+                                     one stays in force"
+                                )),
+                            }
+                        }
+                    };
+                    self.install_outcome = Some(outcome);
+                }
                 RecalibrationAction::Report(outcome) => {
-                    let (succeeded, kind, reason) = match outcome {
-                        RecalibrationOutcome::Recalibrated { .. } => (true, "recalibrated", None),
-                        RecalibrationOutcome::Failed(reason) => {
-                            (false, "recalibration_failed", Some(reason))
+                    let installed = self.install_outcome.take();
+                    let (succeeded, kind, reason, change) = match (outcome, installed) {
+                        (RecalibrationOutcome::Recalibrated { .. }, Some(Err(reason))) => {
+                            (false, "recalibration_failed", Some(reason), None)
+                        }
+                        (RecalibrationOutcome::Recalibrated { .. }, Some(Ok(change))) => {
+                            (true, "recalibrated", None, Some(change))
+                        }
+                        (RecalibrationOutcome::Recalibrated { .. }, None) => {
+                            (true, "recalibrated", None, None)
+                        }
+                        (RecalibrationOutcome::Failed(reason), _) => {
+                            (false, "recalibration_failed", Some(reason), None)
                         }
                     };
                     self.last_recalibration = Some((succeeded, monitor_s));
@@ -652,9 +744,21 @@ impl Appliance {
                         } else {
                             NoteLevel::Warn
                         },
-                        match &reason {
-                            None => format!("{kind}: rebaselined {}", rebaselined.join(", ")),
-                            Some(r) => format!("{kind}: {r}"),
+                        match (&reason, &change) {
+                            (Some(r), _) => format!("{kind}: {r}"),
+                            (None, Some(c)) => format!(
+                                "{kind}: calibration {} in force (base moved {:.3} mm, {:.4} deg; \
+                                 tool {:.3} mm against {}); rebaselined {}",
+                                c.id,
+                                c.base_change_mm.unwrap_or(0.0),
+                                c.base_change_deg.unwrap_or(0.0),
+                                c.tool_change_mm.unwrap_or(0.0),
+                                c.previous_id.as_deref().unwrap_or("no calibration before"),
+                                rebaselined.join(", ")
+                            ),
+                            (None, None) => {
+                                format!("{kind}: rebaselined {}", rebaselined.join(", "))
+                            }
                         },
                     ));
                     let components = rebaselined.clone();
@@ -662,18 +766,49 @@ impl Appliance {
                         let mut e = EventPayload::other(id, kind, None, unix_s);
                         e.reason = reason;
                         e.components = Some(components);
+                        e.calibration = change;
                         e
                     })?;
                 }
-                // The robot's path, recording and solve: asked for only with a robot in the
-                // machine's options, which this build does not give it yet.
-                other => self.notes.push((
-                    NoteLevel::Error,
-                    format!("recalibration: {other:?} is not carried out by this build"),
-                )),
+                // The program, the recording and the solve are the robot room's.
+                robot @ (RecalibrationAction::StartProgram(_)
+                | RecalibrationAction::StopProgram
+                | RecalibrationAction::BeginRecording
+                | RecalibrationAction::EndRecording
+                | RecalibrationAction::Solve) => self.robot_actions.push(robot),
             }
         }
         Ok(())
+    }
+
+    /// The calibration in force against `previous`: how far base and tool moved.
+    fn change_against(&self, previous: Option<&CalibrationRecord>) -> CalibrationChange {
+        let now = self.calibration.as_ref();
+        let transforms = |c: Option<&CalibrationRecord>| c.and_then(|c| c.transforms().ok());
+        let (new, old) = (transforms(now), transforms(previous));
+        let delta = |pick: fn(&(Pose, Pose)) -> &Pose| match (&new, &old) {
+            (Some(n), Some(o)) => {
+                let (n, o) = (pick(n), pick(o));
+                let r = (n.translation.vector - o.translation.vector).norm();
+                let a = o.rotation.angle_to(&n.rotation).to_degrees();
+                (Some(r), Some(a))
+            }
+            _ => (None, None),
+        };
+        let (base_change_mm, base_change_deg) = delta(|p| &p.0);
+        let (tool_change_mm, tool_change_deg) = delta(|p| &p.1);
+        CalibrationChange {
+            id: now.map_or(String::new(), |c| c.id.clone()),
+            previous_id: previous.map(|c| c.id.clone()),
+            base_change_mm,
+            base_change_deg,
+            tool_change_mm,
+            tool_change_deg,
+            held_out_rms_mm: now
+                .and_then(|c| c.result.get("held_out"))
+                .and_then(|h| h.get("rms_mm"))
+                .and_then(Value::as_f64),
+        }
     }
 
     /// `…/calibration` (retained): the calibration in force, or nothing without one.

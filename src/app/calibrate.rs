@@ -102,3 +102,32 @@ pub fn calibrate_session(
     progress(total, total);
     Ok(calibrator.finish()?)
 }
+
+/// The solve of a field recalibration: calibrates the session recorded in `dir` and checks
+/// the result against `gate`. `Ok`: the `calibrate --json` object (with `held_out`) of a result
+/// that passed; `Err`: why not, every broken limit named (the parameter, its value, the limit).
+pub fn calibrate_and_gate(
+    dir: &std::path::Path,
+    gate: &crate::calibrate::gate::Gate,
+) -> Result<serde_json::Value, String> {
+    let session = Session::read(dir).map_err(|e| format!("the recorded session: {e}"))?;
+    let result = calibrate_session(&session, &CalibrateOptions::default(), &mut |_, _| {})
+        .map_err(|e| format!("the calibration of the recorded session: {e}"))?;
+    let verdict = gate.check(&result);
+    if !verdict.pass {
+        return Err(format!(
+            "the new calibration did not pass the quality gate: {}",
+            verdict.failures.join("; ")
+        ));
+    }
+    let advice = crate::calibrate::advice::advise(
+        &setup_of(&session),
+        &result,
+        &crate::calibrate::advice::AdviceOptions::default(),
+    );
+    serde_json::to_value(crate::report::json::WithHeldOut {
+        payload: crate::report::calibration::calibration_json(&result, advice.as_ref()),
+        held_out: crate::report::json::HeldOutJson::of(&result.held_out),
+    })
+    .map_err(|e| format!("the calibration as JSON: {e}"))
+}

@@ -335,23 +335,8 @@ pub fn open_sources(config: &MeasureConfig) -> Result<Sources, MeasureError> {
         error,
     };
     let spec = config.joints().source();
-    let joints: Box<dyn JointSource> = match spec {
-        JointSourceSpec::Rtde { addr } => Box::new(
-            RtdeClient::connect_with_clock(addr, RtdeOptions::default(), clock.clone())
-                .map_err(joints_err)?,
-        ),
-        JointSourceSpec::Mqtt { host, port, topic } => {
-            let mut opts = MqttJointOptions::new(host.clone(), *port, topic.clone());
-            opts.client_id = format!("cellwatch-measure-{}", std::process::id());
-            Box::new(MqttJointSource::connect_with_clock(opts, clock.clone()).map_err(joints_err)?)
-        }
-        // Read again (it was checked when the config was read): the file may be large and is
-        // cheap to parse, and the config stays a plain value.
-        JointSourceSpec::Replay(path) => Box::new(
-            ReplaySource::open_with_max_gap(path, config.joints().timeout().as_secs_f64())
-                .map_err(joints_err)?,
-        ),
-    };
+    let joints = open_joints(spec, config.joints().timeout(), clock.clone(), "measure")
+        .map_err(joints_err)?;
     let (camera, joint_state): (Box<dyn FrameSource>, _) = match config.camera().source() {
         CameraSource::Images(dir) => (Box::new(ImageDirSource::open(dir)?), None),
         CameraSource::Sim(SimScenario::Default) => {
@@ -386,6 +371,34 @@ pub fn open_sources(config: &MeasureConfig) -> Result<Sources, MeasureError> {
         camera,
         joint_state,
         pacing,
+    })
+}
+
+/// The joint source `spec` names, on `clock`; `tag` goes into an MQTT client id
+/// (`cellwatch-TAG-PID`). A replay's gaps may be at most `timeout` long.
+pub fn open_joints(
+    spec: &JointSourceSpec,
+    timeout: Duration,
+    clock: SharedClock,
+    tag: &str,
+) -> Result<Box<dyn JointSource>, JointError> {
+    Ok(match spec {
+        JointSourceSpec::Rtde { addr } => Box::new(RtdeClient::connect_with_clock(
+            addr,
+            RtdeOptions::default(),
+            clock,
+        )?),
+        JointSourceSpec::Mqtt { host, port, topic } => {
+            let mut opts = MqttJointOptions::new(host.clone(), *port, topic.clone());
+            opts.client_id = format!("cellwatch-{tag}-{}", std::process::id());
+            Box::new(MqttJointSource::connect_with_clock(opts, clock)?)
+        }
+        // Read again (it was checked when the config was read): the file may be large and is
+        // cheap to parse, and the config stays a plain value.
+        JointSourceSpec::Replay(path) => Box::new(ReplaySource::open_with_max_gap(
+            path,
+            timeout.as_secs_f64(),
+        )?),
     })
 }
 

@@ -7,5 +7,6 @@ pub mod calibrate;
 pub mod controls;
 pub mod measure;
 pub mod record;
+pub mod robot_cell;
 pub mod run;
 pub mod service;

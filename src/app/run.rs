@@ -21,6 +21,7 @@ use sha2::{Digest, Sha256};
 
 use crate::app::appliance::{Appliance, ApplianceError, ApplianceOptions, NoteLevel, StepReport};
 use crate::app::controls::Controls;
+use crate::app::robot_cell::RobotCell;
 use crate::app::service::{Service, StopSignal};
 use crate::capture::images::ImageDirSource;
 use crate::capture::scenario::ScenarioSource;
@@ -31,6 +32,7 @@ use crate::geometry::Pose;
 use crate::hw::gpiocdev::{GpioButton, GpioLed};
 use crate::monitor::View;
 use crate::mqtt::link::{read_pem, LinkOptions, MqttLink, TlsFiles};
+use crate::protocol::recalibration::RecalibrationOptions;
 use crate::publish::requests::CommandAuth;
 use crate::publish::{rfc3339, LatencyMs, StatsPayload};
 use crate::sim::scenario::{Scenario, ScenarioRenderer};
@@ -256,7 +258,17 @@ pub fn appliance_options(config: &RunConfig) -> ApplianceOptions {
             .collect(),
         state_interval_s: config.state_interval_s,
         state_dir: config.state_dir.clone(),
-        robot_watch: None,
+        robot_watch: config.robot.as_ref().map(|r| r.watch.clone()),
+        recalibration: match &config.robot {
+            None => RecalibrationOptions::default(),
+            Some(r) => RecalibrationOptions {
+                robot: true,
+                program: config.ur_program.as_ref().map(|p| p.program.clone()),
+                motion_timeout_s: r.motion_timeout_s,
+                recording_timeout_s: r.recording_timeout_s,
+                path_end_s: r.path_end_s,
+            },
+        },
     }
 }
 
@@ -272,6 +284,13 @@ pub struct FrameWork {
     max_rig_rms_px: f64,
     max_view_sigma_mm: f64,
     min_marker_contrast: f64,
+    /// The tool rig's index, with the robot half.
+    tool_rig: Option<usize>,
+    /// The last frame's world rig view (usable, as the monitor's) and tool rig pose (any
+    /// unambiguous one: the recording and the stop detector judge its stability themselves).
+    last_camera_from_world: Option<Pose>,
+    last_camera_from_tool: Option<Pose>,
+    last_world_seen: bool,
 }
 
 impl FrameWork {
@@ -285,7 +304,26 @@ impl FrameWork {
             max_rig_rms_px: config.max_rig_rms_px,
             max_view_sigma_mm: config.max_view_sigma_mm,
             min_marker_contrast: config.min_marker_contrast,
+            tool_rig: config.robot.as_ref().map(|r| r.tool_rig),
+            last_camera_from_world: None,
+            last_camera_from_tool: None,
+            last_world_seen: false,
         })
+    }
+
+    /// The last frame's world rig view, when it was usable.
+    pub fn camera_from_world(&self) -> Option<&Pose> {
+        self.last_camera_from_world.as_ref()
+    }
+
+    /// The last frame's tool rig pose (robot half only).
+    pub fn camera_from_tool(&self) -> Option<&Pose> {
+        self.last_camera_from_tool.as_ref()
+    }
+
+    /// Whether the last frame showed the world rig at all.
+    pub fn world_seen(&self) -> bool {
+        self.last_world_seen
     }
 
     /// How many components are watched.
@@ -346,6 +384,13 @@ impl FrameWork {
             .pose_of(self.world_rig)
             .filter(|p| usable(p))
             .map(|p| p.camera_from_rig);
+        self.last_camera_from_world = world;
+        self.last_world_seen = observation.pose_of(self.world_rig).is_some();
+        self.last_camera_from_tool = self
+            .tool_rig
+            .and_then(|rig| observation.pose_of(rig))
+            .filter(|p| !p.ambiguous)
+            .map(|p| p.camera_from_rig);
         for (slot, rig) in self.view_poses.iter_mut().zip(&self.component_rigs) {
             *slot = observation
                 .pose_of(*rig)
@@ -388,6 +433,7 @@ pub fn run(
     import_calibration_file(config, &mut app)?;
     let mut controls = open_controls(config, &mut app);
     let mut work = FrameWork::new(config)?;
+    let mut robot = RobotCell::new(config, None);
     let fps = config.camera.fps();
     let live = matches!(
         config.camera.source(),
@@ -426,6 +472,9 @@ pub fn run(
                 }
                 app.service_link(Duration::from_millis(100), monitor_s, unix_now_s())?;
                 controls.tick(&mut app, ms_since_start(), monitor_s, unix_now_s())?;
+                if let Some(r) = robot.as_mut() {
+                    r.before_frame(&mut app, monitor_s, unix_now_s())?;
+                }
                 flush_notes(&mut app);
             }
         }
@@ -448,6 +497,9 @@ pub fn run(
             if stop.requested() {
                 break 'outer "stopped by a signal".to_string();
             }
+            if let Some(r) = robot.as_mut() {
+                r.before_frame(&mut app, monitor_s, unix_now_s())?;
+            }
             let t0 = Instant::now();
             let frame = match source.next_frame() {
                 Ok(Some(f)) => f,
@@ -462,6 +514,9 @@ pub fn run(
                     while !stop.requested() {
                         app.service_link(Duration::from_millis(100), monitor_s, unix_now_s())?;
                         controls.tick(&mut app, ms_since_start(), monitor_s, unix_now_s())?;
+                        if let Some(r) = robot.as_mut() {
+                            r.before_frame(&mut app, monitor_s, unix_now_s())?;
+                        }
                         flush_notes(&mut app);
                     }
                     break 'outer "stopped by a signal after the source ended".to_string();
@@ -507,6 +562,17 @@ pub fn run(
                     continue;
                 }
             };
+            if let Some(r) = robot.as_mut() {
+                r.after_frame(
+                    &mut app,
+                    frame,
+                    work.camera_from_world(),
+                    work.camera_from_tool(),
+                    work.world_seen(),
+                    monitor_s,
+                    unix_s,
+                )?;
+            }
             events += report.events as u64;
             backoff = Duration::from_secs(1);
             service.frame_processed(Instant::now());

@@ -11,6 +11,8 @@
 //! threshold_deg = 0.5                  # ... or turn (default 0.5)
 //! motion_timeout_s = 300               # without a program: wait this long for the path to start
 //! recording_timeout_s = 1800           # the whole recording must be over within this
+//! path_end_s = 30                      # without a program: the path is over once the robot
+//!                                      # stood still this long after a stored pose
 //! program = "cellwatch_path.urp"       # optional: started through the Dashboard Server
 //!
 //! [tool]
@@ -74,6 +76,7 @@ pub struct RawRobotHalf<'a> {
     pub threshold_deg: Option<&'a Spanned<f64>>,
     pub motion_timeout_s: Option<&'a Spanned<f64>>,
     pub recording_timeout_s: Option<&'a Spanned<f64>>,
+    pub path_end_s: Option<&'a Spanned<f64>>,
 }
 
 /// The robot half, validated.
@@ -88,6 +91,7 @@ pub struct RobotSetup {
     pub gate: Gate,
     pub motion_timeout_s: f64,
     pub recording_timeout_s: f64,
+    pub path_end_s: f64,
 }
 
 /// Validates the robot half; `None` without `[joints]` (and then none of its tables may be
@@ -111,6 +115,7 @@ pub fn robot_setup(
             (robot.threshold_deg.is_some(), "[robot] threshold_deg"),
             (robot.motion_timeout_s.is_some(), "[robot] motion_timeout_s"),
             (robot.recording_timeout_s.is_some(), "[robot] recording_timeout_s"),
+            (robot.path_end_s.is_some(), "[robot] path_end_s"),
             (tool.is_some(), "[tool]"),
             (raw_protocol.is_some(), "[protocol]"),
             (gate.is_some(), "[gate]"),
@@ -177,6 +182,7 @@ pub fn robot_setup(
         1.0,
         86_400.0,
     )?;
+    let path_end_s = get(robot.path_end_s, "[robot] path_end_s", 30.0, 0.5, 3600.0)?;
     let gate = gate_limits(cfg, gate)?;
     Ok(Some(RobotSetup {
         model,
@@ -187,6 +193,7 @@ pub fn robot_setup(
         gate,
         motion_timeout_s,
         recording_timeout_s,
+        path_end_s,
     }))
 }
 

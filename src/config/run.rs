@@ -117,6 +117,7 @@ struct RawRunRobot {
     threshold_deg: Option<Spanned<f64>>,
     motion_timeout_s: Option<Spanned<f64>>,
     recording_timeout_s: Option<Spanned<f64>>,
+    path_end_s: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -385,6 +386,7 @@ impl RunConfig {
             threshold_deg: raw.robot.as_ref().and_then(|r| r.threshold_deg.as_ref()),
             motion_timeout_s: raw.robot.as_ref().and_then(|r| r.motion_timeout_s.as_ref()),
             recording_timeout_s: raw.robot.as_ref().and_then(|r| r.recording_timeout_s.as_ref()),
+            path_end_s: raw.robot.as_ref().and_then(|r| r.path_end_s.as_ref()),
         };
         let robot = robot_setup(
             &cfg,

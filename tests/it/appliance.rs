@@ -79,6 +79,7 @@ fn options(state_dir: &Path, commands: bool) -> ApplianceOptions {
         state_interval_s: 10.0,
         state_dir: state_dir.to_path_buf(),
         robot_watch: None,
+        recalibration: Default::default(),
     }
 }
 

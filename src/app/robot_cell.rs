@@ -1,0 +1,550 @@
+//! The run loop's robot room: the joint feed of `[joints]`, the robot's still stops for its
+//! watch, and the robot half of a field recalibration (the UR program started through the
+//! Dashboard Server, the measurement session recorded into the state directory, its solve
+//! and quality gate). Every decision is someone else's: when a stop counts
+//! (`protocol::robot_stops`, `protocol::measurement`), what the recalibration does next
+//! (`protocol::recalibration`, through the appliance), whether the base moved
+//! (`monitor::robot_watch`); this room does the IO they ask for and hands back what happened.
+//!
+//! The loop calls [`RobotCell::before_frame`] (drain the joint readings that arrived, hear from
+//! the program and the solve, carry out the recalibration's robot actions) and
+//! [`RobotCell::after_frame`] with each frame's detected world and tool rigs. The program and
+//! the solve run on their own threads (a program runs for minutes, a solve for seconds; the
+//! frame loop, the broker and the watchdog must not wait for them) and report over channels.
+//!
+//! The session is `STATE_DIR/recalibration/session`. A recalibration cut short (a cancel, a
+//! timeout, a power cut) leaves it there and the next one continues it: the stops it holds are
+//! skipped. Once solved, passed or not, it becomes `STATE_DIR/recalibration/last-session` (the
+//! one before is removed), for the user to look at with `cellwatch calibrate --report`.
+//!
+//! A joint feed that cannot be reached or fails is a warning and is opened again with backoff
+//! (1 s doubling to 30 s); the cameras' watch goes on meanwhile.
+//!
+//! Must not touch: the recalibration's decisions, MQTT, the frame pipeline.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver, TryRecvError};
+use std::sync::Arc;
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+use crate::app::appliance::{Appliance, ApplianceError};
+use crate::app::measure::{open_joints, Recording};
+use crate::capture::sim::SharedJoints;
+use crate::capture::Frame;
+use crate::config::run::RunConfig;
+use crate::config::robot_cell::RobotSetup;
+use crate::config::MeasureConfig;
+use crate::geometry::Pose;
+use crate::joints::dashboard::{DashboardClient, DashboardError, DashboardOptions, RunOptions, Wait};
+use crate::joints::{JointSample, JointSource, NextSample};
+use crate::protocol::recalibration::{Action, Input};
+use crate::protocol::robot_stops::StopDetector;
+use crate::robot::RobotModel;
+use crate::store::calibration::CalibrationRecord;
+use crate::time::MonotonicClock;
+
+/// How long one read of the joint feed waits when nothing has arrived.
+const READ_WAIT: Duration = Duration::from_millis(1);
+/// Longest the joint feed is drained before a frame (readings that queued up while a frame
+/// was processed come back at once).
+const DRAIN_BUDGET: Duration = Duration::from_millis(5);
+/// `RobotMoving` goes to the recalibration at most this often, s.
+const MOVING_REPORT_INTERVAL_S: f64 = 0.25;
+
+/// What the program's thread says.
+enum ProgramNews {
+    Started,
+    Stopped,
+    Failed(String),
+}
+
+struct ProgramWorker {
+    cancel: Arc<AtomicBool>,
+    news: Receiver<ProgramNews>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Drop for ProgramWorker {
+    fn drop(&mut self) {
+        // The thread stops the program it started before it ends.
+        self.cancel.store(true, Ordering::SeqCst);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// The robot room (see the module docs).
+pub struct RobotCell {
+    setup: RobotSetup,
+    recording_config: MeasureConfig,
+    /// The program and the Dashboard Server's address.
+    program: Option<(String, String)>,
+    session_dir: PathBuf,
+    last_session_dir: PathBuf,
+    started: Instant,
+    joints: Option<Box<dyn JointSource>>,
+    reopen_at: Instant,
+    backoff: Duration,
+    stops: StopDetector,
+    /// The latest reading's joints, rad.
+    latest_q: Vec<f64>,
+    latest_moving: bool,
+    last_moving_report_s: f64,
+    /// A `sim:` scenario renders the robot at these joints.
+    sim_joints: Option<SharedJoints>,
+    recording: Option<Recording>,
+    recorded_poses: usize,
+    program_worker: Option<ProgramWorker>,
+    solve: Option<(Receiver<Result<serde_json::Value, String>>, JoinHandle<()>)>,
+}
+
+impl RobotCell {
+    /// The robot room of `config`; `None` without the robot half (`[joints]`).
+    pub fn new(config: &RunConfig, sim_joints: Option<SharedJoints>) -> Option<RobotCell> {
+        let setup = config.robot.clone()?;
+        let recording_config = config.recording_config()?;
+        let program = config.ur_program.as_ref().map(|p| {
+            let rtde = match setup.joints.source() {
+                crate::config::sections::JointSourceSpec::Rtde { addr } => addr.clone(),
+                other => other.describe(),
+            };
+            (p.program.clone(), p.dashboard_addr(&rtde))
+        });
+        let dir = config.state_dir.join("recalibration");
+        let stops = StopDetector::new(setup.stillness.clone())
+            .expect("[protocol] was validated with the same machine");
+        let now = Instant::now();
+        Some(RobotCell {
+            session_dir: dir.join("session"),
+            last_session_dir: dir.join("last-session"),
+            setup,
+            recording_config,
+            program,
+            started: now,
+            joints: None,
+            reopen_at: now,
+            backoff: Duration::from_secs(1),
+            stops,
+            latest_q: Vec::new(),
+            latest_moving: false,
+            last_moving_report_s: f64::NEG_INFINITY,
+            sim_joints,
+            recording: None,
+            recorded_poses: 0,
+            program_worker: None,
+            solve: None,
+        })
+    }
+
+    /// The recalibration's session directory.
+    pub fn session_dir(&self) -> &Path {
+        &self.session_dir
+    }
+
+    fn robot(&self) -> &RobotModel {
+        &self.setup.model
+    }
+
+    /// Before a frame: the joint readings that arrived, news of the program and the solve,
+    /// and the recalibration's robot actions.
+    pub fn before_frame(
+        &mut self,
+        app: &mut Appliance,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        self.drain_joints(app, monitor_s, unix_s)?;
+        self.hear_program(app, monitor_s, unix_s)?;
+        self.hear_solve(app, monitor_s, unix_s)?;
+        if let Some(shared) = &self.sim_joints {
+            if !self.latest_q.is_empty() {
+                shared.set(&self.latest_q);
+            }
+        }
+        self.carry_out(app, monitor_s, unix_s)
+    }
+
+    /// After a frame: `camera_from_world` the world rig's usable view, `camera_from_tool` the
+    /// tool rig's pose, `world_seen` whether the world rig was detected at all.
+    #[allow(clippy::too_many_arguments)]
+    pub fn after_frame(
+        &mut self,
+        app: &mut Appliance,
+        frame: &Frame,
+        camera_from_world: Option<&Pose>,
+        camera_from_tool: Option<&Pose>,
+        world_seen: bool,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        if let Some(rec) = &mut self.recording {
+            let result = rec.on_frame(self.started.elapsed(), frame, camera_from_tool, world_seen);
+            self.after_recording_step(app, result.err().map(|e| e.to_string()), monitor_s, unix_s)?;
+        }
+        if let Some(stop) = self.stops.on_frame(camera_from_world, camera_from_tool) {
+            if !app.is_recalibrating() && stop.q_rad.len() == self.robot().dof() {
+                let base_from_flange = self.robot().base_from_flange(&stop.q_rad);
+                app.on_robot_stop(&base_from_flange, &stop.world_from_tool, unix_s)?;
+            }
+        }
+        self.carry_out(app, monitor_s, unix_s)
+    }
+
+    /// Drains the joint feed (opening it when it is due).
+    fn drain_joints(
+        &mut self,
+        app: &mut Appliance,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        if self.joints.is_none() {
+            if Instant::now() < self.reopen_at {
+                return Ok(());
+            }
+            let spec = self.setup.joints.source();
+            match open_joints(spec, self.setup.joints.timeout(), MonotonicClock::shared(), "run") {
+                Ok(j) => {
+                    app.note_info(format!("joint feed {}: connected", spec.describe()));
+                    self.joints = Some(j);
+                    self.backoff = Duration::from_secs(1);
+                }
+                Err(e) => {
+                    self.joint_feed_failed(app, e.to_string());
+                    return Ok(());
+                }
+            }
+        }
+        let start = Instant::now();
+        loop {
+            let Some(joints) = self.joints.as_mut() else {
+                return Ok(());
+            };
+            if start.elapsed() >= DRAIN_BUDGET {
+                return Ok(());
+            }
+            match joints.next_sample(READ_WAIT) {
+                Ok(NextSample::Sample(s)) => self.on_sample(app, &s, monitor_s, unix_s)?,
+                Ok(NextSample::Timeout) => return Ok(()),
+                Ok(NextSample::Ended) => {
+                    self.joint_feed_failed(app, "the feed ended".into());
+                    return Ok(());
+                }
+                Err(e) => {
+                    self.joint_feed_failed(app, e.to_string());
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    fn joint_feed_failed(&mut self, app: &mut Appliance, reason: String) {
+        app.note_warning(format!(
+            "joint feed {}: {reason}; the robot is not watched until it is back (retrying in {} s)",
+            self.setup.joints.source().describe(),
+            self.backoff.as_secs()
+        ));
+        self.joints = None;
+        self.reopen_at = Instant::now() + self.backoff;
+        self.backoff = (self.backoff * 2).min(Duration::from_secs(30));
+    }
+
+    fn on_sample(
+        &mut self,
+        app: &mut Appliance,
+        s: &JointSample,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        if s.q_rad.len() != self.robot().dof() {
+            self.joint_feed_failed(
+                app,
+                format!(
+                    "a reading has {} joints but [robot] has {}",
+                    s.q_rad.len(),
+                    self.robot().dof()
+                ),
+            );
+            return Ok(());
+        }
+        // A bad reading (not finite, time going back) changes nothing and is not fatal.
+        let _ = self.stops.on_joints(s);
+        self.latest_q.clone_from(&s.q_rad);
+        self.latest_moving = s.qd_rad_s.as_ref().is_some_and(|qd| {
+            qd.iter()
+                .any(|v| v.abs() >= self.setup.stillness.qd_threshold_rad_s)
+        });
+        if let Some(rec) = &mut self.recording {
+            let result = rec.on_sample(self.started.elapsed(), s);
+            self.after_recording_step(app, result.err().map(|e| e.to_string()), monitor_s, unix_s)?;
+        }
+        if self.latest_moving
+            && app.is_recalibrating()
+            && monitor_s - self.last_moving_report_s >= MOVING_REPORT_INTERVAL_S
+        {
+            self.last_moving_report_s = monitor_s;
+            app.recalibration_input(Input::RobotMoving, monitor_s, unix_s)?;
+        }
+        Ok(())
+    }
+
+    /// After the recording took a reading or a frame: its notes, new poses, its end or failure.
+    fn after_recording_step(
+        &mut self,
+        app: &mut Appliance,
+        error: Option<String>,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        let Some(rec) = &mut self.recording else {
+            return Ok(());
+        };
+        for note in rec.take_notes() {
+            app.note_info(format!("recalibration: {note}"));
+        }
+        if let Some(e) = error {
+            self.recording = None;
+            return app.recalibration_input(Input::RecordingFailed(e), monitor_s, unix_s);
+        }
+        let poses = rec.poses_in_session();
+        if poses != self.recorded_poses {
+            self.recorded_poses = poses;
+            app.recalibration_input(Input::PoseStored { poses }, monitor_s, unix_s)?;
+        }
+        if rec.ended().is_some() {
+            self.recording = None;
+            app.recalibration_input(Input::RecordingEnded { poses }, monitor_s, unix_s)?;
+        }
+        Ok(())
+    }
+
+    fn hear_program(
+        &mut self,
+        app: &mut Appliance,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        let Some(worker) = &self.program_worker else {
+            return Ok(());
+        };
+        let news = match worker.news.try_recv() {
+            Ok(n) => n,
+            Err(TryRecvError::Empty) => return Ok(()),
+            Err(TryRecvError::Disconnected) => {
+                self.program_worker = None;
+                return Ok(());
+            }
+        };
+        let input = match news {
+            ProgramNews::Started => Input::ProgramStarted,
+            ProgramNews::Stopped => {
+                self.program_worker = None;
+                Input::ProgramStopped
+            }
+            ProgramNews::Failed(reason) => {
+                self.program_worker = None;
+                Input::ProgramFailed(reason)
+            }
+        };
+        app.recalibration_input(input, monitor_s, unix_s)
+    }
+
+    fn hear_solve(
+        &mut self,
+        app: &mut Appliance,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        let Some((rx, _)) = &self.solve else {
+            return Ok(());
+        };
+        let result = match rx.try_recv() {
+            Ok(r) => r,
+            Err(TryRecvError::Empty) => return Ok(()),
+            Err(TryRecvError::Disconnected) => Err("the solve ended without a result".into()),
+        };
+        if let Some((_, handle)) = self.solve.take() {
+            let _ = handle.join();
+        }
+        let ts = crate::publish::rfc3339(unix_s);
+        let record = result.and_then(|value| {
+            CalibrationRecord::new(value, ts, "field recalibration".into(), None)
+                .map_err(|e| format!("the new calibration is not usable: {e}"))
+        });
+        app.recalibration_solved(record, monitor_s, unix_s)
+    }
+
+    /// The recalibration's robot actions, in order.
+    fn carry_out(
+        &mut self,
+        app: &mut Appliance,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        // An action may lead to inputs whose actions come back here: until none is left.
+        loop {
+            let actions = app.take_robot_actions();
+            if actions.is_empty() {
+                return Ok(());
+            }
+            for action in actions {
+                self.act(app, action, monitor_s, unix_s)?;
+            }
+        }
+    }
+
+    fn act(
+        &mut self,
+        app: &mut Appliance,
+        action: Action,
+        monitor_s: f64,
+        unix_s: f64,
+    ) -> Result<(), ApplianceError> {
+        match action {
+            Action::StartProgram(program) => {
+                let addr = match &self.program {
+                    Some((_, addr)) => addr.clone(),
+                    None => {
+                        return app.recalibration_input(
+                            Input::ProgramFailed("no Dashboard Server address".into()),
+                            monitor_s,
+                            unix_s,
+                        )
+                    }
+                };
+                app.note_info(format!("recalibration: starting {program} through {addr}"));
+                self.program_worker = Some(start_program(
+                    addr,
+                    program,
+                    Duration::from_secs_f64(self.setup.recording_timeout_s),
+                ));
+            }
+            // Dropping the worker cancels it: its thread stops the program.
+            Action::StopProgram => self.program_worker = None,
+            Action::BeginRecording => {
+                self.recorded_poses = 0;
+                let begun = std::fs::create_dir_all(self.session_dir.parent().unwrap_or(&self.session_dir))
+                    .map_err(|e| format!("{}: {e}", self.session_dir.display()))
+                    .and_then(|_| {
+                        Recording::begin(
+                            self.recording_config.clone(),
+                            &self.session_dir,
+                            self.started.elapsed(),
+                        )
+                        .map_err(|e| e.to_string())
+                    });
+                match begun {
+                    Ok(rec) => {
+                        self.recorded_poses = rec.poses_in_session();
+                        self.recording = Some(rec);
+                        self.after_recording_step(app, None, monitor_s, unix_s)?;
+                        app.note_info(format!(
+                            "recalibration: recording into {}",
+                            self.session_dir.display()
+                        ));
+                    }
+                    Err(e) => {
+                        app.recalibration_input(Input::RecordingFailed(e), monitor_s, unix_s)?
+                    }
+                }
+            }
+            Action::EndRecording => self.recording = None,
+            Action::Solve => {
+                let (tx, rx) = mpsc::channel();
+                let (dir, last) = (self.session_dir.clone(), self.last_session_dir.clone());
+                let gate = self.setup.gate.clone();
+                app.note_info(format!("recalibration: solving {}", dir.display()));
+                let handle = thread::Builder::new()
+                    .name("cellwatch-solve".into())
+                    .spawn(move || {
+                        let result = crate::app::calibrate::calibrate_and_gate(&dir, &gate);
+                        // Solved, passed or not: the next recalibration starts afresh.
+                        let _ = std::fs::remove_dir_all(&last);
+                        let _ = std::fs::rename(&dir, &last);
+                        let _ = tx.send(result);
+                    });
+                match handle {
+                    Ok(h) => self.solve = Some((rx, h)),
+                    Err(e) => {
+                        app.recalibration_solved(
+                            Err(format!("cannot start the solve: {e}")),
+                            monitor_s,
+                            unix_s,
+                        )?;
+                    }
+                }
+            }
+            other => app.note_warning(format!("recalibration: {other:?} is not the robot's")),
+        }
+        Ok(())
+    }
+}
+
+/// Starts `program` through the Dashboard Server at `addr` on a thread of its own.
+fn start_program(addr: String, program: String, timeout: Duration) -> ProgramWorker {
+    let cancel = Arc::new(AtomicBool::new(false));
+    let (tx, rx) = mpsc::channel();
+    let flag = cancel.clone();
+    let handle = thread::Builder::new()
+        .name("cellwatch-program".into())
+        .spawn(move || {
+            let mut client = match DashboardClient::connect(&addr, DashboardOptions::default()) {
+                Ok(c) => c,
+                Err(e) => {
+                    let _ = tx.send(ProgramNews::Failed(e.to_string()));
+                    return;
+                }
+            };
+            let mut started = false;
+            let options = RunOptions {
+                poll_interval: Duration::from_millis(250),
+                timeout,
+                ..RunOptions::default()
+            };
+            let result = client.run_program_with(&program, &options, &mut |pause| {
+                // The first wait comes after `play` and the first programState: it plays.
+                if !started {
+                    started = true;
+                    let _ = tx.send(ProgramNews::Started);
+                }
+                let until = Instant::now() + pause;
+                while Instant::now() < until {
+                    if flag.load(Ordering::SeqCst) {
+                        return Wait::Cancel;
+                    }
+                    thread::sleep(Duration::from_millis(20));
+                }
+                Wait::Continue
+            });
+            let news = match result {
+                Ok(_) => {
+                    if !started {
+                        let _ = tx.send(ProgramNews::Started);
+                    }
+                    ProgramNews::Stopped
+                }
+                // Cancelled by the loop: it knows.
+                Err(DashboardError::Cancelled { .. }) => return,
+                Err(e) => ProgramNews::Failed(e.to_string()),
+            };
+            let _ = tx.send(news);
+        });
+    match handle {
+        Ok(h) => ProgramWorker {
+            cancel,
+            news: rx,
+            handle: Some(h),
+        },
+        Err(e) => {
+            let (tx, rx) = mpsc::channel();
+            let _ = tx.send(ProgramNews::Failed(format!("cannot start its thread: {e}")));
+            ProgramWorker {
+                cancel,
+                news: rx,
+                handle: None,
+            }
+        }
+    }
+}
