@@ -499,6 +499,25 @@ impl RunConfig {
             )),
             None => s.push_str("mqtt: none (events are logged only)\n"),
         }
+        if let Some(r) = &self.robot {
+            s.push_str(&format!(
+                "robot: {} ({} joints), tool rig {}, joints {} (timeout {} s); watched at {} mm, \
+                 {} deg; recalibration gate: reprojection {} px, base std {} mm / {} deg, tool \
+                 std {} mm, held-out {} mm\n",
+                r.model.name,
+                r.model.dof(),
+                self.rigs.rigs()[r.tool_rig].name,
+                r.joints.source().describe(),
+                r.joints.timeout().as_secs_f64(),
+                r.watch.threshold_mm,
+                r.watch.threshold_deg,
+                r.gate.max_reprojection_rms_px,
+                r.gate.max_base_std_mm,
+                r.gate.max_base_std_deg,
+                r.gate.max_tool_std_mm,
+                r.gate.max_held_out_rms_mm
+            ));
+        }
         if let Some(p) = &self.ur_program {
             s.push_str(&format!(
                 "robot program: {} through the Dashboard Server on port {}\n",
@@ -856,6 +875,7 @@ mod tests {
         let rigs = [
             Rig::planar_grid("world", dict, 2, 2, 50.0, 10.0, 0).unwrap(),
             Rig::planar_grid("fixture-a", dict, 2, 2, 40.0, 10.0, 10).unwrap(),
+            Rig::planar_grid("tool", dict, 2, 2, 30.0, 8.0, 20).unwrap(),
         ];
         std::fs::write(d.join("rigs.toml"), crate::vision::rig::rigs_to_toml(&rigs)).unwrap();
         d
@@ -944,8 +964,9 @@ mod hw_robot_tests {
     fn the_tables_resolve_with_their_documented_defaults() {
         let parse = |x: &str| parse_in("the_tables_resolve_with_their_documented_defaults", x);
         let c = parse(
-            "[robot]\nprogram = \"cellwatch_path.urp\"\n[button]\nline = \"CW_BUTTON\"\n\
-             [led]\nline = \"CW_LED\"\nchip = \"gpiochip0\"\nactive_low = true\n",
+            "[robot]\nmodel = \"ur3\"\nprogram = \"cellwatch_path.urp\"\n[button]\nline = \"CW_BUTTON\"\n\
+             [led]\nline = \"CW_LED\"\nchip = \"gpiochip0\"\nactive_low = true\n\
+             [tool]\nboard = \"tool\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n",
         )
         .unwrap();
         assert_eq!(
@@ -984,8 +1005,9 @@ mod hw_robot_tests {
             "{d}"
         );
         let c = parse(
-            "[robot]\nprogram = \"cal/path.urp\"\ndashboard_port = 30999\n[button]\nline = \"B\"\n\
-             chip = \"/dev/gpiochip4\"\nactive_low = true\ndebounce_ms = 0\n",
+            "[robot]\nmodel = \"ur3\"\nprogram = \"cal/path.urp\"\ndashboard_port = 30999\n[button]\nline = \"B\"\n\
+             chip = \"/dev/gpiochip4\"\nactive_low = true\ndebounce_ms = 0\n\
+             [tool]\nboard = \"tool\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n",
         )
         .unwrap();
         let p = c.ur_program.unwrap();
@@ -1156,5 +1178,139 @@ mod hw_robot_tests {
             e.contains(&format!("run.toml:{}:", lines_before + 3)),
             "{e}"
         );
+    }
+}
+
+#[cfg(test)]
+mod robot_half_tests {
+    //! The robot half (`config::robot_cell`): defaults, and an error test for each key.
+    use super::*;
+
+    const HALF: &str = "[robot]\nmodel = \"ur3\"\n[tool]\nboard = \"tool\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n";
+
+    fn parse(test: &str, extra: &str) -> Result<RunConfig, ConfigError> {
+        RunConfig::from_toml_str(
+            &format!("{}{extra}", super::tests::GOOD_FOR_OTHERS),
+            &super::tests::dir_for_others(test).join("run.toml"),
+        )
+    }
+
+    #[test]
+    fn the_robot_half_resolves_with_its_documented_defaults() {
+        let c = parse("robot_half_defaults", HALF).unwrap();
+        let r = c.robot.as_ref().unwrap();
+        assert_eq!(r.model.name, "ur3");
+        assert_eq!(c.rig_list()[r.tool_rig].name, "tool");
+        assert_eq!(r.joints.source().describe(), "rtde:127.0.0.1:30004");
+        assert_eq!(r.watch, crate::monitor::robot_watch::RobotWatchOptions::default());
+        assert_eq!(r.gate, crate::calibrate::gate::Gate::default());
+        assert_eq!(r.stillness, crate::protocol::stillness::StillnessOptions::default());
+        assert_eq!(
+            (r.motion_timeout_s, r.recording_timeout_s, r.path_end_s),
+            (300.0, 1800.0, 30.0)
+        );
+        let m = c.recording_config().unwrap();
+        assert_eq!(m.tool().name, "tool");
+        assert_eq!(m.max_poses(), None);
+        assert!(
+            c.describe().contains("robot: ur3 (6 joints), tool rig tool, joints rtde:127.0.0.1:30004"),
+            "{}",
+            c.describe()
+        );
+        let c = parse(
+            "robot_half_set",
+            &format!(
+                "{HALF}[protocol]\nsettle_s = 0.2\nframes_per_pose = 3\n[gate]\nmax_base_std_mm = 0.2\n\
+                 max_held_out_rms_mm = 1.0\n"
+            ),
+        )
+        .unwrap();
+        let r = c.robot.unwrap();
+        assert_eq!((r.stillness.settle_s, r.stillness.frames_per_pose), (0.2, 3));
+        assert_eq!((r.gate.max_base_std_mm, r.gate.max_held_out_rms_mm), (0.2, 1.0));
+        assert!(parse("robot_half_none", "").unwrap().robot.is_none());
+    }
+
+    #[test]
+    fn every_robot_half_key_has_its_error() {
+        let err = |x: &str| parse("robot_half_errors", x).unwrap_err().to_string();
+        let with = |robot: &str, rest: &str| {
+            err(&format!(
+                "[robot]\nmodel = \"ur3\"\n{robot}\n[tool]\nboard = \"tool\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n{rest}"
+            ))
+        };
+        let cases: Vec<(String, &str, &str)> = vec![
+            (err("[robot]\nmodel = \"ur3\"\n"), "[robot] model", "needs the robot's joint feed"),
+            (err("[robot]\nthreshold_mm = 2.0\n"), "[robot] threshold_mm", "add [joints]"),
+            (err("[tool]\nboard = \"tool\"\n"), "[tool]", "add [joints]"),
+            (err("[protocol]\nsettle_s = 1.0\n"), "[protocol]", "add [joints]"),
+            (err("[gate]\nmax_base_std_mm = 1.0\n"), "[gate]", "add [joints]"),
+            (
+                err("[robot]\nprogram = \"a.urp\"\n"),
+                "[robot] program",
+                "needs the robot's joint feed",
+            ),
+            (
+                err("[joints]\nsource = \"rtde:127.0.0.1\"\n"),
+                "[robot] model",
+                "missing",
+            ),
+            (
+                err("[robot]\nmodel = \"ur3\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n"),
+                "[tool] board",
+                "missing",
+            ),
+            (
+                err("[robot]\nmodel = \"ur99\"\n[tool]\nboard = \"tool\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n"),
+                "[robot] model",
+                "ur99",
+            ),
+            (
+                err("[robot]\nmodel = \"ur3\"\n[tool]\nboard = \"world\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n"),
+                "[tool] board",
+                "two different rigs",
+            ),
+            (
+                err("[robot]\nmodel = \"ur3\"\n[tool]\nboard = \"fixture-a\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n"),
+                "[tool] board",
+                "cannot be a [[component]]",
+            ),
+            (
+                err("[robot]\nmodel = \"ur3\"\n[tool]\nboard = \"nope\"\n[joints]\nsource = \"rtde:127.0.0.1\"\n"),
+                "[tool] board",
+                "names no rig",
+            ),
+            (
+                err("[robot]\nmodel = \"ur3\"\n[tool]\nboard = \"tool\"\n[joints]\nsource = \"serial:x\"\n"),
+                "[joints] source",
+                "serial",
+            ),
+            (
+                err("[robot]\nmodel = \"ur3\"\n[tool]\nboard = \"tool\"\n[joints]\nsource = \"rtde:127.0.0.1\"\ntimeout_s = 0\n"),
+                "[joints] timeout_s",
+                "not a timeout",
+            ),
+            (with("threshold_mm = 0.0", ""), "[robot] threshold_mm", "0.001"),
+            (with("threshold_deg = 100.0", ""), "[robot] threshold_deg", "90"),
+            (with("motion_timeout_s = 0.5", ""), "[robot] motion_timeout_s", "86400"),
+            (with("recording_timeout_s = -1.0", ""), "[robot] recording_timeout_s", "86400"),
+            (with("path_end_s = 0.1", ""), "[robot] path_end_s", "3600"),
+            (with("", "[protocol]\nsettle_s = -1.0\n"), "[protocol] settle_s", "seconds"),
+            (with("", "[protocol]\nframes_per_pose = 0\n"), "[protocol] frames_per_pose", "1..="),
+            (with("", "[protocol]\nsettle = 1.0\n"), "unknown field `settle`", "settle_s"),
+            (with("", "[gate]\nmax_reprojection_rms_px = 0.0\n"), "[gate] max_reprojection_rms_px", "0.001"),
+            (with("", "[gate]\nmax_base_std_mm = 1e9\n"), "[gate] max_base_std_mm", "1000"),
+            (with("", "[gate]\nmax_base_std_deg = 0.0\n"), "[gate] max_base_std_deg", "1.000e-5"),
+            (with("", "[gate]\nmax_tool_std_mm = -1.0\n"), "[gate] max_tool_std_mm", "1000"),
+            (with("", "[gate]\nmax_tool_std_deg = 91.0\n"), "[gate] max_tool_std_deg", "90"),
+            (with("", "[gate]\nmax_rejected_fraction = 1.5\n"), "[gate] max_rejected_fraction", "1"),
+            (with("", "[gate]\nmax_correlation = 0.1\n"), "[gate] max_correlation", "0.5"),
+            (with("", "[gate]\nmax_held_out_rms_mm = 0.0\n"), "[gate] max_held_out_rms_mm", "0.001"),
+            (with("", "[gate]\nmax_rms = 1.0\n"), "unknown field `max_rms`", "max_reprojection_rms_px"),
+        ];
+        for (e, key, fix) in cases {
+            assert!(e.contains(key) && e.contains(fix), "expected {key} / {fix} in: {e}");
+            assert!(e.contains("run.toml"), "{e}");
+        }
     }
 }
