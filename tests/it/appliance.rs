@@ -739,3 +739,75 @@ fn the_button_acknowledges_and_recalibrates_and_the_led_says_so() {
     );
     assert!(of("recalibration_failed").is_empty(), "{seen:?}");
 }
+
+#[test]
+fn a_robot_recalibration_installs_only_a_passed_result_and_says_what_changed() {
+    use cellwatch::protocol::recalibration::{Action, Input, RecalibrationOptions, Trigger};
+    let broker = Broker::start("appliance_robot_recalibration");
+    let state = scratch_dir("appliance_robot_recalibration_state");
+    let mut opts = options(&state, false);
+    opts.recalibration = RecalibrationOptions {
+        robot: true,
+        program: Some("cellwatch_path.urp".into()),
+        ..RecalibrationOptions::default()
+    };
+    let mut app = Appliance::open(opts, Some(link(&broker.url(), "cw-app-recal")), None).unwrap();
+    wait_connected(&mut app);
+    let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
+    let mut cell = Cell::new();
+    run(&mut app, &mut cell, 0, 30, |_, _| {});
+    let old = calibration(431.3, "file:/etc/cellwatch/calibration.json", Some("ab"));
+    app.install_calibration(old.clone()).unwrap();
+
+    // A failing gate: the old calibration stays in force and the reason is the event's.
+    app.start_recalibration(Trigger::Button, 3.0, 1_765_630_003.0).unwrap();
+    assert_eq!(app.state().0, "calibrating");
+    assert_eq!(
+        app.take_robot_actions(),
+        [Action::StartProgram("cellwatch_path.urp".into())]
+    );
+    let t = 1_765_630_004.0;
+    app.recalibration_input(Input::ProgramStarted, 4.0, t).unwrap();
+    assert_eq!(app.take_robot_actions(), [Action::BeginRecording]);
+    app.recalibration_input(Input::PoseStored { poses: 3 }, 5.0, t).unwrap();
+    app.recalibration_input(Input::ProgramStopped, 6.0, t).unwrap();
+    assert_eq!(app.take_robot_actions(), [Action::EndRecording, Action::Solve]);
+    app.recalibration_solved(
+        Err("base parameter z0 is not determined by the data".into()),
+        7.0,
+        t,
+    )
+    .unwrap();
+    assert_eq!(app.calibration().unwrap().id, old.id);
+    assert_eq!(app.state().0, "running");
+
+    // A passing one: installed, and the event says how far base and tool moved.
+    app.start_recalibration(Trigger::Button, 8.0, t).unwrap();
+    app.take_robot_actions();
+    app.recalibration_input(Input::ProgramStarted, 9.0, t).unwrap();
+    app.recalibration_input(Input::PoseStored { poses: 12 }, 10.0, t).unwrap();
+    app.recalibration_input(Input::ProgramStopped, 11.0, t).unwrap();
+    app.take_robot_actions();
+    let new = calibration(433.3, "field recalibration", None);
+    app.recalibration_solved(Ok(new.clone()), 12.0, t).unwrap();
+    assert_eq!(app.calibration().unwrap().id, new.id);
+    assert_eq!(app.calibrations().load().unwrap().current.unwrap().1.id, new.id);
+
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let (failed, done) = loop {
+        app.service_link(Duration::from_millis(50), 12.0, t).unwrap();
+        let (f, d) = (events_of(&sub, "recalibration_failed"), events_of(&sub, "recalibrated"));
+        if !f.is_empty() && !d.is_empty() {
+            break (f, d);
+        }
+        assert!(Instant::now() < deadline, "no recalibration events");
+    };
+    assert_eq!(failed.len(), 1);
+    assert!(failed[0]["reason"].as_str().unwrap().contains("z0 is not determined"), "{}", failed[0]);
+    assert_eq!(done.len(), 1);
+    let c = &done[0]["calibration"];
+    assert_eq!(c["id"], new.id.as_str());
+    assert_eq!(c["previous_id"], old.id.as_str());
+    assert!((c["base_change_mm"].as_f64().unwrap() - 2.0).abs() < 1e-9, "{c}");
+    assert_eq!(c["tool_change_mm"].as_f64().unwrap(), 0.0);
+}
