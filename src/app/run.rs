@@ -416,6 +416,17 @@ pub fn run(
     exit_at_end: bool,
     stop: &StopSignal,
 ) -> Result<RunSummary, RunError> {
+    run_with_controls(config, exit_at_end, stop, None)
+}
+
+/// [`run`] with the button and LED given (tests: `hw::fake`) instead of the config's GPIO
+/// lines (`None`: the config's).
+pub fn run_with_controls(
+    config: &RunConfig,
+    exit_at_end: bool,
+    stop: &StopSignal,
+    controls: Option<Controls>,
+) -> Result<RunSummary, RunError> {
     std::fs::create_dir_all(&config.state_dir)
         .map_err(|e| RunError::Setup(format!("state_dir {}: {e}", config.state_dir.display())))?;
     let _lock = crate::store::lock::DirLock::acquire(&config.state_dir, "run")
@@ -431,7 +442,10 @@ pub fn run(
     let mut app = Appliance::open(options, link.0, link.1)?;
     let mut service = Service::from_env();
     import_calibration_file(config, &mut app)?;
-    let mut controls = open_controls(config, &mut app);
+    let mut controls = match controls {
+        Some(c) => c,
+        None => open_controls(config, &mut app),
+    };
     let mut work = FrameWork::new(config)?;
     let mut robot = RobotCell::new(config, None);
     let fps = config.camera.fps();
