@@ -144,6 +144,21 @@ impl RobotCell {
         &self.session_dir
     }
 
+    /// Creates or continues the session.
+    fn begin_recording(&self) -> Result<Recording, crate::app::measure::MeasureError> {
+        if let Some(parent) = self.session_dir.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| crate::app::measure::MeasureError::OutDir {
+                dir: parent.display().to_string(),
+                message: format!("cannot create it: {e}"),
+            })?;
+        }
+        Recording::begin(
+            self.recording_config.clone(),
+            &self.session_dir,
+            self.started.elapsed(),
+        )
+    }
+
     fn robot(&self) -> &RobotModel {
         &self.setup.model
     }
@@ -425,19 +440,29 @@ impl RobotCell {
             Action::StopProgram => self.program_worker = None,
             Action::BeginRecording => {
                 self.recorded_poses = 0;
-                let begun = std::fs::create_dir_all(self.session_dir.parent().unwrap_or(&self.session_dir))
-                    .map_err(|e| format!("{}: {e}", self.session_dir.display()))
-                    .and_then(|_| {
-                        Recording::begin(
-                            self.recording_config.clone(),
-                            &self.session_dir,
-                            self.started.elapsed(),
-                        )
-                        .map_err(|e| e.to_string())
-                    });
+                let begun = match self.begin_recording() {
+                    // A session of another setup (the config changed since it was cut short)
+                    // cannot be continued: it is put aside and a new one begun.
+                    Err(e) if e.is_input_error() && self.session_dir.exists() => {
+                        app.note_warning(format!(
+                            "recalibration: {e}; the old session goes to {} and a new one begins",
+                            self.last_session_dir.display()
+                        ));
+                        let _ = std::fs::remove_dir_all(&self.last_session_dir);
+                        std::fs::rename(&self.session_dir, &self.last_session_dir)
+                            .map_err(|e| {
+                                crate::app::measure::MeasureError::OutDir {
+                                    dir: self.session_dir.display().to_string(),
+                                    message: format!("cannot put it aside: {e}"),
+                                }
+                            })
+                            .and_then(|_| self.begin_recording())
+                    }
+                    other => other,
+                };
                 match begun {
                     Ok(rec) => {
-                        self.recorded_poses = rec.poses_in_session();
+                        // A continued session's poses count (PoseStored) at once.
                         self.recording = Some(rec);
                         self.after_recording_step(app, None, monitor_s, unix_s)?;
                         app.note_info(format!(
@@ -445,9 +470,11 @@ impl RobotCell {
                             self.session_dir.display()
                         ));
                     }
-                    Err(e) => {
-                        app.recalibration_input(Input::RecordingFailed(e), monitor_s, unix_s)?
-                    }
+                    Err(e) => app.recalibration_input(
+                        Input::RecordingFailed(e.to_string()),
+                        monitor_s,
+                        unix_s,
+                    )?,
                 }
             }
             Action::EndRecording => self.recording = None,
