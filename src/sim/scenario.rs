@@ -19,13 +19,25 @@
 //! translation_mm = [300.0, 0.0, 0.0]    # world_from_component at the start
 //! rotation_deg = [0.0, 0.0, 10.0]       # rotation vector, deg
 //!
-//! [[move]]                   # at at_s, `rig` (a component, "world" or "camera") moves:
+//! [robot]                    # optional: a robot whose tool rig is rendered at its joints
+//! model = "ur3"              # a preset of crate::robot::RobotModel (ur3, ur3e, ur5, ...)
+//! tool_rig = "tool"          # the rig on the flange (one of the config's rigs)
+//! base_translation_mm = [0.0, 400.0, 0.0]   # world_from_base at the start; each part
+//! base_rotation_deg = [0.0, 0.0, 0.0]       #   defaults to the virtual cell's (sim::virtual_cell)
+//! tool_translation_mm = [0.0, 0.0, 60.0]    # flange_from_tool; defaults as the base's
+//! tool_rotation_deg = [0.0, 0.0, 0.0]
+//! home_q_rad = [0.0, -1.6, 1.6, -1.6, -1.6, 0.0]  # shown before any joint reading
+//!                            # (default: the virtual cell's nominal joints; one per joint)
+//!
+//! [[move]]                   # at at_s, `rig` (a component, "world", "camera" or, with a
+//!                            # [robot], "robot": its base) moves:
 //! at_s = 5.0                 # translated in the room's axes, turned about its own origin
 //! rig = "fixture-a"
 //! translation_mm = [3.0, 0.0, 0.0]
 //! rotation_deg = [0.0, 0.0, 0.0]
 //!
-//! [[hide]]                   # `rig` is not seen from from_s to to_s (an arm passing by)
+//! [[hide]]                   # `rig` is not seen from from_s to to_s (an arm passing by);
+//!                            # "robot" or the tool rig's name hides the tool rig
 //! rig = "fixture-a"
 //! from_s = 8.0
 //! to_s = 12.0
@@ -36,13 +48,18 @@
 //! offset = 10.0
 //! ```
 //!
+//! With a `[robot]`, [`ScenarioRenderer::render_at`] draws the tool rig at the joints given
+//! (the appliance's latest joint reading) and [`Scenario::camera_from_tool`] is its truth:
+//! camera_from_room * room_from_base * base_from_flange(q) * flange_from_tool.
+//!
 //! Must not touch: detection, the monitor, files other than the scenario it is given.
 
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 use crate::geometry::Pose;
-use crate::sim::virtual_cell::camera_looking_at;
+use crate::robot::RobotModel;
+use crate::sim::virtual_cell::{camera_looking_at, VirtualCell};
 use crate::vision::{
     render, CameraModel, GreyImage, MarkerPatterns, RenderOptions, Rig, RigInScene, VisionError,
 };
@@ -50,6 +67,8 @@ use crate::vision::{
 /// The name a move or hide uses for the world rig and for the camera.
 pub const WORLD: &str = "world";
 pub const CAMERA: &str = "camera";
+/// The name a move or hide uses for the robot (its base; hidden: its tool rig).
+pub const ROBOT: &str = "robot";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
@@ -83,6 +102,19 @@ struct RawScenario {
     hide: Vec<RawHide>,
     #[serde(default)]
     light: Vec<RawLight>,
+    robot: Option<RawRobot>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRobot {
+    model: String,
+    tool_rig: String,
+    base_translation_mm: Option<[f64; 3]>,
+    base_rotation_deg: Option<[f64; 3]>,
+    tool_translation_mm: Option<[f64; 3]>,
+    tool_rotation_deg: Option<[f64; 3]>,
+    home_q_rad: Option<Vec<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -141,7 +173,7 @@ impl Change {
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimedChange {
     pub at_s: f64,
-    /// A component's rig name, [`WORLD`] or [`CAMERA`].
+    /// A component's rig name, [`WORLD`], [`CAMERA`] or [`ROBOT`].
     pub target: String,
     pub change: Change,
 }
@@ -169,10 +201,137 @@ pub struct Scenario {
     pub hidden: Vec<Hidden>,
     /// (from s, gain, offset), in time order.
     pub light: Vec<(f64, f64, f64)>,
+    /// The robot standing in the cell, if the scenario has a `[robot]`.
+    pub robot: Option<ScenarioRobot>,
+}
+
+/// A scenario's robot: its tool rig is drawn where the joints put it.
+#[derive(Debug, Clone)]
+pub struct ScenarioRobot {
+    pub model: RobotModel,
+    /// The rig on the flange (a rig name of the config).
+    pub tool_rig: String,
+    /// b_from_0 at the start (the room is the world frame at the start).
+    pub world_from_base: Pose,
+    /// 6_from_e
+    pub flange_from_tool: Pose,
+    /// The joints shown before any reading arrives (and for a reading that does not fit), rad.
+    pub home_q_rad: Vec<f64>,
+}
+
+impl ScenarioRobot {
+    /// `q_rad` when it is a whole, finite joint set of this robot, else the home joints.
+    pub fn joints_or_home<'a>(&'a self, q_rad: Option<&'a [f64]>) -> &'a [f64] {
+        match q_rad {
+            Some(q) if q.len() == self.model.dof() && q.iter().all(|x| x.is_finite()) => q,
+            _ => &self.home_q_rad,
+        }
+    }
+
+    /// 0_from_e at `q_rad` (see [`ScenarioRobot::joints_or_home`]).
+    pub fn base_from_tool(&self, q_rad: Option<&[f64]>) -> Pose {
+        self.model.base_from_flange(self.joints_or_home(q_rad)) * self.flange_from_tool
+    }
 }
 
 fn rotation_from_deg(r: [f64; 3]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_scaled_axis(Vector3::new(r[0], r[1], r[2]).map(f64::to_radians))
+}
+
+/// Reads `[robot]`; `key` makes an error for a key.
+fn parse_robot(
+    r: &RawRobot,
+    rig_names: &[&str],
+    key: &dyn Fn(&str, String) -> ScenarioError,
+) -> Result<ScenarioRobot, ScenarioError> {
+    let model = RobotModel::preset(&r.model).map_err(|_| {
+        key(
+            "robot.model",
+            format!(
+                "unknown robot model '{}' (presets: {})",
+                r.model,
+                crate::robot::PRESET_NAMES.join(", ")
+            ),
+        )
+    })?;
+    if !rig_names.contains(&r.tool_rig.as_str()) {
+        return Err(key(
+            "robot.tool_rig",
+            format!(
+                "unknown rig '{}' (known: {})",
+                r.tool_rig,
+                rig_names.join(", ")
+            ),
+        ));
+    }
+    if [WORLD, CAMERA, ROBOT].contains(&r.tool_rig.as_str()) {
+        return Err(key(
+            "robot.tool_rig",
+            format!(
+                "'{}' names the world rig, the camera or the robot, not a tool rig",
+                r.tool_rig
+            ),
+        ));
+    }
+    for (name, v) in [
+        ("robot.base_translation_mm", r.base_translation_mm),
+        ("robot.tool_translation_mm", r.tool_translation_mm),
+    ] {
+        for x in v.into_iter().flatten() {
+            crate::limits::position_mm(x).map_err(|e| key(name, e.to_string()))?;
+        }
+    }
+    for (name, v) in [
+        ("robot.base_rotation_deg", r.base_rotation_deg),
+        ("robot.tool_rotation_deg", r.tool_rotation_deg),
+    ] {
+        for x in v.into_iter().flatten() {
+            if !(x.is_finite() && x.abs() <= 360.0) {
+                return Err(key(
+                    name,
+                    format!("{x} must be a finite angle within +-360 deg"),
+                ));
+            }
+        }
+    }
+    let cell = VirtualCell::new(model.clone(), 1, 640, 360);
+    if let Some(q) = &r.home_q_rad {
+        if q.len() != model.dof() {
+            return Err(key(
+                "robot.home_q_rad",
+                format!(
+                    "{} joint values, but {} has {} joints",
+                    q.len(),
+                    model.name,
+                    model.dof()
+                ),
+            ));
+        }
+        for &x in q {
+            crate::limits::joint_rad(x).map_err(|e| key("robot.home_q_rad", e.to_string()))?;
+        }
+    }
+    let place = |default: &Pose, t: Option<[f64; 3]>, r: Option<[f64; 3]>| {
+        Pose::from_parts(
+            t.map_or(default.translation, |t| Vector3::from(t).into()),
+            r.map_or(default.rotation, rotation_from_deg),
+        )
+    };
+    Ok(ScenarioRobot {
+        world_from_base: place(
+            &cell.world_from_base,
+            r.base_translation_mm,
+            r.base_rotation_deg,
+        ),
+        flange_from_tool: place(
+            &cell.flange_from_tool,
+            r.tool_translation_mm,
+            r.tool_rotation_deg,
+        ),
+        home_q_rad: r.home_q_rad.clone().unwrap_or(cell.nominal_q_rad),
+        tool_rig: r.tool_rig.clone(),
+        model,
+    })
 }
 
 /// Where everything is at one instant, and what is seen.
@@ -185,6 +344,12 @@ pub struct SceneAt {
     pub world_from_component: Vec<Pose>,
     pub world_hidden: bool,
     pub component_hidden: Vec<bool>,
+    /// b_from_0 (after the robot's moves), with a `[robot]`: the truth a robot watch should find.
+    pub world_from_base: Option<Pose>,
+    /// camera_from_base, with a `[robot]`.
+    pub camera_from_base: Option<Pose>,
+    /// Whether the tool rig is hidden (always true without a `[robot]`).
+    pub tool_hidden: bool,
     pub gain: f64,
     pub offset: f64,
 }
@@ -250,7 +415,21 @@ impl Scenario {
                 "the camera must be at least 100 mm from its target".into(),
             ));
         }
+        let robot = raw
+            .robot
+            .as_ref()
+            .map(|r| parse_robot(r, rig_names, &key))
+            .transpose()?;
         let known = |name: &str, what: &str, allow_special: bool| {
+            if allow_special && name == ROBOT {
+                return match robot {
+                    Some(_) => Ok(()),
+                    None => Err(key(
+                        what,
+                        "'robot' needs a [robot] table in the scenario (model, tool_rig)".into(),
+                    )),
+                };
+            }
             if rig_names.contains(&name) || (allow_special && (name == WORLD || name == CAMERA)) {
                 Ok(())
             } else {
@@ -259,7 +438,11 @@ impl Scenario {
                     format!(
                         "unknown rig '{name}' (known: {}{})",
                         rig_names.join(", "),
-                        if allow_special { ", world, camera" } else { "" }
+                        match (allow_special, robot.is_some()) {
+                            (false, _) => "",
+                            (true, false) => ", world, camera",
+                            (true, true) => ", world, camera, robot",
+                        }
                     ),
                 ))
             }
@@ -268,6 +451,12 @@ impl Scenario {
         for (i, c) in raw.component.iter().enumerate() {
             let k = format!("component[{i}]");
             known(&c.rig, &format!("{k}.rig"), false)?;
+            if robot.as_ref().is_some_and(|r| r.tool_rig == c.rig) {
+                return Err(key(
+                    &format!("{k}.rig"),
+                    format!("'{}' is the robot's tool rig: it is not a component", c.rig),
+                ));
+            }
             if components.iter().any(|(n, _): &(String, Pose)| *n == c.rig) {
                 return Err(key(
                     &format!("{k}.rig"),
@@ -291,6 +480,16 @@ impl Scenario {
             let k = format!("move[{i}]");
             time(&format!("{k}.at_s"), m.at_s)?;
             known(&m.rig, &format!("{k}.rig"), true)?;
+            if robot.as_ref().is_some_and(|r| r.tool_rig == m.rig) {
+                return Err(key(
+                    &format!("{k}.rig"),
+                    format!(
+                        "'{}' is the tool rig: it moves with the robot's joints; move \
+                         \"robot\" to move the base",
+                        m.rig
+                    ),
+                ));
+            }
             for x in m.translation_mm {
                 crate::limits::position_mm(x)
                     .map_err(|e| key(&format!("{k}.translation_mm"), e.to_string()))?;
@@ -353,7 +552,16 @@ impl Scenario {
             moves,
             hidden,
             light,
+            robot,
         })
+    }
+
+    /// camera_from_tool at `t_s` with the robot at `q_rad` (`None`, or not a whole finite
+    /// joint set: the home joints), as [`ScenarioRenderer::render_at`] draws it; `None`
+    /// without a `[robot]`.
+    pub fn camera_from_tool(&self, t_s: f64, q_rad: Option<&[f64]>) -> Option<Pose> {
+        let robot = self.robot.as_ref()?;
+        Some(self.at(t_s).camera_from_base? * robot.base_from_tool(q_rad))
     }
 
     /// Frames in the scenario (`None`: endless).
@@ -367,10 +575,16 @@ impl Scenario {
         let mut room_from_camera = self.camera_from_world.inverse();
         let mut room_from_world = Pose::identity();
         let mut room_from_component: Vec<Pose> = self.components.iter().map(|(_, p)| *p).collect();
+        let mut room_from_base = self.robot.as_ref().map(|r| r.world_from_base);
         for m in self.moves.iter().filter(|m| m.at_s <= t_s) {
             match m.target.as_str() {
                 CAMERA => room_from_camera = m.change.apply(&room_from_camera),
                 WORLD => room_from_world = m.change.apply(&room_from_world),
+                ROBOT => {
+                    if let Some(b) = room_from_base.as_mut() {
+                        *b = m.change.apply(b);
+                    }
+                }
                 name => {
                     if let Some(i) = self.components.iter().position(|(n, _)| n == name) {
                         room_from_component[i] = m.change.apply(&room_from_component[i]);
@@ -406,6 +620,12 @@ impl Scenario {
                 .iter()
                 .map(|(n, _)| hidden(n) || hidden(CAMERA))
                 .collect(),
+            world_from_base: room_from_base.map(|b| room_from_world.inverse() * b),
+            camera_from_base: room_from_base.map(|b| camera_from_room * b),
+            tool_hidden: self
+                .robot
+                .as_ref()
+                .is_none_or(|r| hidden(ROBOT) || hidden(&r.tool_rig) || hidden(CAMERA)),
             gain,
             offset,
         }
@@ -419,11 +639,13 @@ pub struct ScenarioRenderer {
     camera: CameraModel,
     world_rig: Rig,
     component_rigs: Vec<Rig>,
+    /// The robot's tool rig, with a `[robot]`.
+    tool_rig: Option<Rig>,
     patterns: MarkerPatterns,
 }
 
 impl ScenarioRenderer {
-    /// `rigs` must hold the world rig and every component's rig.
+    /// `rigs` must hold the world rig, every component's rig and the robot's tool rig.
     pub fn new(
         scenario: Scenario,
         camera: CameraModel,
@@ -444,14 +666,31 @@ impl ScenarioRenderer {
                     })
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let tool_rig = scenario
+            .robot
+            .as_ref()
+            .map(|robot| {
+                rigs.iter()
+                    .find(|r| r.name == robot.tool_rig)
+                    .cloned()
+                    .ok_or_else(|| {
+                        ScenarioError::Render(VisionError::Usage(format!(
+                            "scenario: no rig named '{}' for [robot] tool_rig",
+                            robot.tool_rig
+                        )))
+                    })
+            })
+            .transpose()?;
         let mut all = vec![world_rig.clone()];
         all.extend(component_rigs.iter().cloned());
+        all.extend(tool_rig.iter().cloned());
         let patterns = MarkerPatterns::for_rigs(&all)?;
         Ok(ScenarioRenderer {
             scenario,
             camera,
             world_rig: world_rig.clone(),
             component_rigs,
+            tool_rig,
             patterns,
         })
     }
@@ -469,10 +708,18 @@ impl ScenarioRenderer {
         index as f64 / self.scenario.fps
     }
 
-    /// Renders frame `index` (each frame has its own sensor noise).
+    /// Renders frame `index` (each frame has its own sensor noise); a robot stands at its
+    /// home joints.
     pub fn render(&self, index: u64) -> Result<GreyImage, ScenarioError> {
+        self.render_at(index, None)
+    }
+
+    /// Renders frame `index` with the robot at `q_rad` (`None`, or not a whole finite joint
+    /// set: the home joints); [`Scenario::camera_from_tool`] is where its tool rig is drawn.
+    /// A tool rig out of view or behind the camera is simply not seen.
+    pub fn render_at(&self, index: u64, q_rad: Option<&[f64]>) -> Result<GreyImage, ScenarioError> {
         let at = self.scenario.at(self.time_of(index));
-        let mut scene = Vec::with_capacity(1 + self.component_rigs.len());
+        let mut scene = Vec::with_capacity(2 + self.component_rigs.len());
         if !at.world_hidden {
             scene.push(RigInScene {
                 rig: &self.world_rig,
@@ -486,6 +733,17 @@ impl ScenarioRenderer {
                     camera_from_rig: at.camera_from_component[i],
                 });
             }
+        }
+        if let (Some(rig), Some(robot), Some(camera_from_base), false) = (
+            &self.tool_rig,
+            &self.scenario.robot,
+            at.camera_from_base,
+            at.tool_hidden,
+        ) {
+            scene.push(RigInScene {
+                rig,
+                camera_from_rig: camera_from_base * robot.base_from_tool(q_rad),
+            });
         }
         let options = RenderOptions {
             supersampling: self.scenario.supersampling,
@@ -503,7 +761,12 @@ impl ScenarioRenderer {
 mod tests {
     use super::*;
 
-    const RIGS: &[&str] = &["world", "fixture-a", "pallet"];
+    const RIGS: &[&str] = &["world", "fixture-a", "pallet", "tool"];
+
+    /// The virtual cell's camera and robot (defaults), so its paths show both rigs.
+    const ROBOT_CELL: &str = "camera_position_mm = [600.0, -500.0, 1000.0]\n\
+        camera_target_mm = [145.0, 75.0, 30.0]\nsupersampling = 1\nnoise_sigma = 1.0\n\
+        [robot]\nmodel = \"ur3\"\ntool_rig = \"tool\"\n";
 
     fn parse(text: &str) -> Result<Scenario, ScenarioError> {
         Scenario::from_toml_str(text, "s.toml", RIGS)
@@ -563,5 +826,209 @@ offset = 5.0
         assert!(e("[[light]]\nat_s = 1.0\ngain = 9.0").contains("light[0].gain"));
         assert!(e("colour = 3").contains("unknown field"));
         assert!(e("camera_position_mm = [1e9, 0.0, 0.0]").contains("camera_position_mm"));
+    }
+
+    #[test]
+    fn a_robot_table_takes_the_virtual_cells_geometry_by_default() {
+        let s = parse(ROBOT_CELL).unwrap();
+        let r = s.robot.as_ref().unwrap();
+        let cell = VirtualCell::new(RobotModel::preset("ur3").unwrap(), 1, 1280, 720);
+        assert_eq!(r.world_from_base, cell.world_from_base);
+        assert_eq!(r.flange_from_tool, cell.flange_from_tool);
+        assert_eq!(r.home_q_rad, cell.nominal_q_rad);
+        assert_eq!(r.tool_rig, "tool");
+        // Given parts replace the defaults.
+        let s = parse(
+            "[robot]\nmodel = \"ur5\"\ntool_rig = \"tool\"\nbase_translation_mm = [0.0, 400.0, 0.0]\n\
+             base_rotation_deg = [0.0, 0.0, 90.0]\ntool_translation_mm = [0.0, 0.0, 60.0]\n\
+             tool_rotation_deg = [0.0, 0.0, 0.0]\nhome_q_rad = [0.0, -1.6, 1.6, -1.6, -1.6, 0.0]\n",
+        )
+        .unwrap();
+        let r = s.robot.unwrap();
+        assert_eq!(r.model.name, "ur5");
+        assert!(
+            (r.world_from_base.translation.vector - Vector3::new(0.0, 400.0, 0.0)).norm() < 1e-12
+        );
+        assert!((r.world_from_base.rotation.angle().to_degrees() - 90.0).abs() < 1e-9);
+        assert_eq!(r.flange_from_tool, Pose::translation(0.0, 0.0, 60.0));
+        assert_eq!(r.home_q_rad[1], -1.6);
+        // Without a [robot]: no truth, nothing drawn.
+        let plain = parse("fps = 5.0").unwrap();
+        assert!(plain.robot.is_none() && plain.at(0.0).world_from_base.is_none());
+        assert!(plain.at(0.0).tool_hidden && plain.camera_from_tool(0.0, None).is_none());
+    }
+
+    #[test]
+    fn bad_robot_keys_are_named() {
+        let e = |t: &str| parse(t).unwrap_err().to_string();
+        let robot = "[robot]\nmodel = \"ur3\"\ntool_rig = \"tool\"\n";
+        let with = |extra: &str| e(&format!("{robot}{extra}"));
+        assert!(e("[robot]\nmodel = \"ur4\"\ntool_rig = \"tool\"")
+            .contains("robot.model: unknown robot model 'ur4'"));
+        assert!(e("[robot]\nmodel = \"ur3\"\ntool_rig = \"gripper\"")
+            .contains("robot.tool_rig: unknown rig 'gripper'"));
+        assert!(e("[robot]\nmodel = \"ur3\"\ntool_rig = \"world\"").contains("robot.tool_rig"));
+        assert!(e("[robot]\ntool_rig = \"tool\"").contains("model"));
+        assert!(e("[robot]\nmodel = \"ur3\"").contains("tool_rig"));
+        assert!(with("colour = 1").contains("unknown field"));
+        assert!(with("base_translation_mm = [1e9, 0.0, 0.0]").contains("robot.base_translation_mm"));
+        assert!(with("tool_translation_mm = [0.0, 1e9, 0.0]").contains("robot.tool_translation_mm"));
+        assert!(with("base_rotation_deg = [0.0, 0.0, 400.0]").contains("robot.base_rotation_deg"));
+        assert!(with("tool_rotation_deg = [0.0, -400.0, 0.0]").contains("robot.tool_rotation_deg"));
+        assert!(with("base_translation_mm = [0.0, 0.0]").contains("base_translation_mm"));
+        assert!(with("home_q_rad = [0.0, 1.0]")
+            .contains("robot.home_q_rad: 2 joint values, but ur3 has 6"));
+        assert!(with("home_q_rad = [0.0, 1.0, 2.0, 3.0, 4.0, 90.0]").contains("robot.home_q_rad"));
+        // "robot" needs a [robot]; the tool rig moves only with the robot; it is no component.
+        let m = e("[[move]]\nat_s = 1.0\nrig = \"robot\"");
+        assert!(
+            m.contains("move[0].rig") && m.contains("needs a [robot]"),
+            "{m}"
+        );
+        assert!(e("[[hide]]\nrig = \"robot\"\nfrom_s = 1.0\nto_s = 2.0").contains("hide[0].rig"));
+        let m = with("[[move]]\nat_s = 1.0\nrig = \"tool\"");
+        assert!(
+            m.contains("move[0].rig") && m.contains("move \"robot\""),
+            "{m}"
+        );
+        let c = with("[[component]]\nrig = \"tool\"\ntranslation_mm = [0.0, 0.0, 0.0]");
+        assert!(
+            c.contains("component[0].rig") && c.contains("tool rig"),
+            "{c}"
+        );
+        assert!(e("[[move]]\nat_s = 1.0\nrig = \"nope\"").contains("world, camera)"));
+        assert!(with("[[move]]\nat_s = 1.0\nrig = \"nope\"").contains("world, camera, robot)"));
+    }
+
+    #[test]
+    fn the_robot_base_moves_and_hides_on_the_timeline() {
+        let s = parse(&format!(
+            "{ROBOT_CELL}[[move]]\nat_s = 2.0\nrig = \"robot\"\ntranslation_mm = [2.0, 0.0, 0.0]\n\
+             rotation_deg = [0.0, 0.0, 1.0]\n\
+             [[move]]\nat_s = 4.0\nrig = \"world\"\ntranslation_mm = [0.0, 5.0, 0.0]\n\
+             [[hide]]\nrig = \"robot\"\nfrom_s = 6.0\nto_s = 7.0\n\
+             [[hide]]\nrig = \"tool\"\nfrom_s = 8.0\nto_s = 9.0\n"
+        ))
+        .unwrap();
+        let start = s.robot.as_ref().unwrap().world_from_base;
+        let q = s.robot.as_ref().unwrap().home_q_rad.clone();
+        assert_eq!(s.at(1.9).world_from_base, Some(start));
+        let moved = s.at(2.0).world_from_base.unwrap();
+        // Translated in the room's axes, turned about its own origin.
+        assert!(
+            (moved.translation.vector - start.translation.vector - Vector3::new(2.0, 0.0, 0.0))
+                .norm()
+                < 1e-9
+        );
+        assert!(
+            ((start.rotation.inverse() * moved.rotation)
+                .angle()
+                .to_degrees()
+                - 1.0)
+                .abs()
+                < 1e-9
+        );
+        // The world rig moved by +5 mm in y: the base, still in the room, is 5 mm lower in y in b.
+        let w = s.at(4.0).world_from_base.unwrap();
+        assert!(
+            (w.translation.vector - moved.translation.vector + Vector3::new(0.0, 5.0, 0.0)).norm()
+                < 1e-9
+        );
+        // camera_from_tool follows the base and the joints.
+        let at = s.at(2.0);
+        let truth =
+            at.camera_from_world * moved * s.robot.as_ref().unwrap().base_from_tool(Some(&q));
+        let got = s.camera_from_tool(2.0, Some(&q)).unwrap();
+        assert!((got.translation.vector - truth.translation.vector).norm() < 1e-9);
+        let mut bent = q.clone();
+        bent[0] += 0.1;
+        let other = s.camera_from_tool(2.0, Some(&bent)).unwrap();
+        assert!((other.translation.vector - got.translation.vector).norm() > 1.0);
+        // Wrong length or non-finite: the home joints.
+        assert_eq!(s.camera_from_tool(2.0, Some(&q[..3])), Some(got));
+        let mut nan = q.clone();
+        nan[2] = f64::NAN;
+        assert_eq!(s.camera_from_tool(2.0, Some(&nan)), Some(got));
+        assert!(!s.at(5.0).tool_hidden && s.at(6.5).tool_hidden && s.at(8.5).tool_hidden);
+        assert!(!s.at(7.5).tool_hidden && !s.at(6.5).world_hidden);
+    }
+
+    #[test]
+    fn a_rendered_robot_frame_shows_the_tool_rig_where_camera_from_tool_puts_it() {
+        use crate::vision::FramePipeline;
+        use rand::SeedableRng;
+        let cell = VirtualCell::new(RobotModel::preset("ur3").unwrap(), 1, 1280, 720);
+        let scenario = parse(ROBOT_CELL).unwrap();
+        assert_eq!(
+            scenario.at(0.0).camera_from_world,
+            cell.cameras[0].camera_from_world
+        );
+        let rigs = [cell.world_rig.clone(), cell.tool_rig.clone()];
+        let camera = cell.cameras[0].model;
+        let renderer = ScenarioRenderer::new(scenario, camera, &rigs[0], &rigs).unwrap();
+        let mut pipeline = FramePipeline::new(camera, &rigs).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let path = cell.path(2, 0.35, &mut rng).unwrap();
+        let mut qs: Vec<Option<&[f64]>> = path.iter().map(|q| Some(q.as_slice())).collect();
+        qs.push(None);
+        for (i, q) in qs.into_iter().enumerate() {
+            let image = renderer.render_at(i as u64, q).unwrap();
+            let obs = pipeline.process(&image).unwrap();
+            let truth = renderer
+                .scenario()
+                .camera_from_tool(renderer.time_of(i as u64), q)
+                .unwrap();
+            let seen = obs
+                .pose_of(1)
+                .expect("the tool rig is seen")
+                .camera_from_rig;
+            let d_mm = (seen.translation.vector - truth.translation.vector).norm();
+            let d_deg = (seen.rotation.inverse() * truth.rotation)
+                .angle()
+                .to_degrees();
+            assert!(
+                d_mm < 1.0 && d_deg < 0.3,
+                "pose {i}: {d_mm} mm, {d_deg} deg"
+            );
+            let world = obs
+                .pose_of(0)
+                .expect("the world rig is seen")
+                .camera_from_rig;
+            assert!(
+                (world.translation.vector - cell.cameras[0].camera_from_world.translation.vector)
+                    .norm()
+                    < 1.0
+            );
+        }
+        // Without the tool rig among the rigs: an error naming it.
+        let e = ScenarioRenderer::new(parse(ROBOT_CELL).unwrap(), camera, &rigs[0], &rigs[..1])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("'tool'"), "{e}");
+        // Joints that carry the tool rig behind the camera or far out of view: nothing drawn,
+        // no panic.
+        for (base, behind) in [
+            ("[1100.0, -1100.0, 2000.0]", true),
+            ("[600.0, -500.0, 1000.0]", false),
+        ] {
+            let text = format!("{ROBOT_CELL}base_translation_mm = {base}\n");
+            let r = ScenarioRenderer::new(parse(&text).unwrap(), camera, &rigs[0], &rigs).unwrap();
+            for q in [
+                [0.0, -1.6, 0.0, -1.6, 0.0, 0.0],
+                [3.0, -3.0, 3.0, 3.0, 3.0, 3.0],
+            ] {
+                let z = r
+                    .scenario()
+                    .camera_from_tool(0.0, Some(&q))
+                    .unwrap()
+                    .translation
+                    .z;
+                assert!(!behind || z < 0.0, "{base}: z = {z} mm");
+                let image = r.render_at(0, Some(&q)).unwrap();
+                let obs = pipeline.process(&image).unwrap();
+                assert!(obs.pose_of(0).is_some());
+                assert!(!behind || obs.pose_of(1).is_none());
+            }
+        }
     }
 }
