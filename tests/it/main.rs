@@ -24,5 +24,6 @@ mod service_unit;
 mod steady_state;
 mod store_kill;
 mod support;
+mod ur_cell;
 mod vision;
 mod vision_io;
