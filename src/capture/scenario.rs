@@ -23,9 +23,19 @@ pub struct ScenarioSource {
 
 impl ScenarioSource {
     pub fn new(renderer: ScenarioRenderer, name: &str) -> ScenarioSource {
+        Self::with_joints(renderer, name, SharedJoints::new())
+    }
+
+    /// A source whose robot stands at the joints of `joints` (a handle the caller keeps, e.g.
+    /// when the source is opened behind a `Box<dyn FrameSource>`).
+    pub fn with_joints(
+        renderer: ScenarioRenderer,
+        name: &str,
+        joints: SharedJoints,
+    ) -> ScenarioSource {
         ScenarioSource {
             renderer,
-            joints: SharedJoints::new(),
+            joints,
             q_rad: Vec::new(),
             next: 0,
             frame: Frame::empty(),
@@ -101,8 +111,13 @@ mod tests {
 
     #[test]
     fn frames_show_the_robot_at_the_shared_joints() {
-        let (mut src, cell) = source(true);
-        let joints = src.joints();
+        let (src, cell) = source(true);
+        // The caller's handle is the source's.
+        let joints = SharedJoints::new();
+        let mut src = ScenarioSource::with_joints(src.renderer, "s.toml", joints.clone());
+        let mut got = Vec::new();
+        src.joints().read_into(&mut got);
+        assert!(got.is_empty());
         // Before any reading: the home joints.
         let home = src.renderer().render_at(0, None).unwrap();
         assert_eq!(src.next_frame().unwrap().unwrap().image, home);

@@ -965,6 +965,21 @@ mod tests {
         assert_eq!((s.plays, s.stopped_by_client, s.paths_finished), (1, 1, 0));
         thread::sleep(Duration::from_millis(300));
         assert_eq!(cell.status().paths_finished, 0);
+        // RTDE clients come and go: a second one after the first paused and left streams too.
+        for _ in 0..2 {
+            let mut c = RtdeClient::connect(&cell.rtde_addr, RtdeOptions::default()).unwrap();
+            let NextSample::Sample(x) = c.next_sample(Duration::from_secs(2)).unwrap() else {
+                panic!("no sample");
+            };
+            assert_eq!(x.q_rad, home);
+            c.stop().unwrap();
+        }
+        assert_eq!(cell.status().rtde_connections, 2);
+        assert!(
+            cell.status().errors.is_empty(),
+            "{:?}",
+            cell.status().errors
+        );
         // Nothing loaded yet on a fresh controller: play is refused.
         let fresh = UrCell::start(UrCellConfig::new(path));
         assert!(dashboard(&fresh).play().is_err());
