@@ -132,6 +132,8 @@ struct Inner {
     status: Status,
     pending: Option<Pending>,
     idle: IdleScript,
+    /// `set_idle` was called and the motion has not taken the new script up yet.
+    idle_changed: bool,
 }
 
 /// A scripted UR controller on two loopback ports (see the module docs).
@@ -149,7 +151,9 @@ impl UrCell {
     pub fn start(config: UrCellConfig) -> UrCell {
         let start_q = match &config.idle {
             IdleScript::Still { q_rad, .. } => q_rad.clone(),
-            IdleScript::Cycle { stops, .. } => stops[0].clone(),
+            IdleScript::Cycle { stops, .. } => {
+                stops.first().expect("an idle cycle needs a stop").clone()
+            }
         };
         assert!(
             config.path.iter().all(|q| q.len() == start_q.len()),
@@ -178,6 +182,7 @@ impl UrCell {
             },
             pending: None,
             idle: config.idle.clone(),
+            idle_changed: false,
         }));
         let shutdown = Arc::new(AtomicBool::new(false));
         let listen = || {
@@ -228,9 +233,12 @@ impl UrCell {
         }
     }
 
-    /// Replaces the idle script (from the next idle stop on; at once while idle).
+    /// Replaces the idle script: at once while idle (the robot moves from where it is to the
+    /// new script's first stop), after the path while the calibration program plays.
     pub fn set_idle(&self, idle: IdleScript) {
-        lock(&self.shared).idle = idle;
+        let mut g = lock(&self.shared);
+        g.idle = idle;
+        g.idle_changed = true;
     }
 }
 
@@ -286,16 +294,21 @@ impl Runner {
         from: &[f64],
     ) -> Runner {
         let n = samples(move_s);
+        let stops_empty = stops.is_empty();
         Runner {
             stops,
             move_s,
             hold_s,
             repeat,
             next: 0,
-            phase: Phase::Moving {
-                from: from.to_vec(),
-                i: 0,
-                n,
+            phase: if stops_empty {
+                Phase::Done
+            } else {
+                Phase::Moving {
+                    from: from.to_vec(),
+                    i: 0,
+                    n,
+                }
             },
         }
     }
@@ -426,10 +439,15 @@ fn rtde_thread(
                 }
                 Some(Pending::Stop) => {
                     runner = Runner::idle(&inner.idle, &q);
+                    inner.idle_changed = false;
                     on_path = false;
                     inner.status.path_stop = None;
                 }
                 None => {}
+            }
+            if inner.idle_changed && !on_path {
+                runner = Runner::idle(&inner.idle, &q);
+                inner.idle_changed = false;
             }
             let step = runner.step(&mut q, &mut qd);
             let st = &mut inner.status;
@@ -441,6 +459,7 @@ fn rtde_thread(
                     st.program_state = ProgramState::Stopped;
                     st.path_stop = None;
                     runner = Runner::idle(&inner.idle, &q);
+                    inner.idle_changed = false;
                 }
                 Step::Holding { reached: true, .. } if !on_path => st.idle_stops_reached += 1,
                 _ => {}
@@ -980,6 +999,17 @@ mod tests {
             "{:?}",
             cell.status().errors
         );
+        // A new idle script is taken up at once.
+        let reached = cell.status().idle_stops_reached;
+        let b = vec![0.3; 6];
+        cell.set_idle(IdleScript::Cycle {
+            stops: vec![vec![0.2; 6], b.clone()],
+            move_s: 0.1,
+            hold_s: 0.1,
+        });
+        assert!(cell
+            .wait_until(Duration::from_secs(5), |s| s.holding && s.q_rad == b)
+            .is_some_and(|s| s.idle_stops_reached >= reached + 2));
         // Nothing loaded yet on a fresh controller: play is refused.
         let fresh = UrCell::start(UrCellConfig::new(path));
         assert!(dashboard(&fresh).play().is_err());
