@@ -184,6 +184,9 @@ pub struct Appliance {
     pending_install: Option<CalibrationRecord>,
     /// What the last install changed, or why it failed, for the report that follows it.
     install_outcome: Option<Result<CalibrationChange, String>>,
+    /// The components the running recalibration rebaselined (its report names them; with a
+    /// robot the report comes minutes after the rebaseline).
+    rebaselined: Vec<String>,
     /// The alarms (moved or missing components, a moved robot) the button acknowledged; a new
     /// alarm shows on the LED again.
     acknowledged: Vec<String>,
@@ -320,6 +323,7 @@ impl Appliance {
             robot_actions: Vec::new(),
             pending_install: None,
             install_outcome: None,
+            rebaselined: Vec::new(),
             acknowledged: Vec::new(),
             notes,
         })
@@ -671,7 +675,6 @@ impl Appliance {
         monitor_s: f64,
         unix_s: f64,
     ) -> Result<(), ApplianceError> {
-        let mut rebaselined: Vec<String> = Vec::new();
         for action in actions {
             match action {
                 RecalibrationAction::Respond {
@@ -690,6 +693,7 @@ impl Appliance {
                 }
                 RecalibrationAction::SetState(state) => self.set_state(state, None, unix_s),
                 RecalibrationAction::Rebaseline => {
+                    self.rebaselined.clear();
                     let outcome = self.monitor.rebaseline(None)?;
                     if !outcome.events.is_empty() {
                         self.store_layout("recalibration", unix_s)?;
@@ -697,7 +701,7 @@ impl Appliance {
                     for e in outcome.events.iter() {
                         self.monitor_event(e, unix_s)?;
                         if let Some(spec) = e.component.and_then(|i| self.monitor.spec(i)) {
-                            rebaselined.push(spec.name.clone());
+                            self.rebaselined.push(spec.name.clone());
                         }
                     }
                     for i in 0..self.monitor.component_count() {
@@ -754,14 +758,14 @@ impl Appliance {
                                 c.base_change_deg.unwrap_or(0.0),
                                 c.tool_change_mm.unwrap_or(0.0),
                                 c.previous_id.as_deref().unwrap_or("no calibration before"),
-                                rebaselined.join(", ")
+                                self.rebaselined.join(", ")
                             ),
                             (None, None) => {
-                                format!("{kind}: rebaselined {}", rebaselined.join(", "))
+                                format!("{kind}: rebaselined {}", self.rebaselined.join(", "))
                             }
                         },
                     ));
-                    let components = rebaselined.clone();
+                    let components = std::mem::take(&mut self.rebaselined);
                     self.emit(|id| {
                         let mut e = EventPayload::other(id, kind, None, unix_s);
                         e.reason = reason;

@@ -25,6 +25,7 @@ use crate::app::robot_cell::RobotCell;
 use crate::app::service::{Service, StopSignal};
 use crate::capture::images::ImageDirSource;
 use crate::capture::scenario::ScenarioSource;
+use crate::capture::sim::SharedJoints;
 use crate::capture::{CaptureError, FrameSource, SimScenario};
 use crate::config::run::RunConfig;
 use crate::config::sections::CameraSource;
@@ -84,6 +85,15 @@ fn unix_now_s() -> f64 {
 
 /// Opens the configured frame source.
 pub fn open_source(config: &RunConfig) -> Result<Box<dyn FrameSource>, CaptureError> {
+    open_source_with_joints(config, &SharedJoints::new())
+}
+
+/// [`open_source`] whose `sim:` scenario renders its robot at the joints in `joints` (the
+/// robot room sets them to its latest reading).
+pub fn open_source_with_joints(
+    config: &RunConfig,
+    joints: &SharedJoints,
+) -> Result<Box<dyn FrameSource>, CaptureError> {
     match config.camera.source() {
         CameraSource::Images(dir) => Ok(Box::new(ImageDirSource::open(dir)?)),
         CameraSource::Sim(SimScenario::File(path)) => {
@@ -99,7 +109,7 @@ pub fn open_source(config: &RunConfig) -> Result<Box<dyn FrameSource>, CaptureEr
             let renderer = ScenarioRenderer::new(scenario, *config.camera.model(), world, config.rig_list())
                 .map_err(|e| CaptureError::Spec { spec: spec(), message: e.to_string() })?;
             let name = path.file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned());
-            Ok(Box::new(ScenarioSource::new(renderer, &name)))
+            Ok(Box::new(ScenarioSource::with_joints(renderer, &name, joints.clone())))
         }
         CameraSource::V4l2(device) => {
             crate::capture::open_v4l2(device, config.camera.model(), config.camera.fps())
@@ -447,7 +457,8 @@ pub fn run_with_controls(
         None => open_controls(config, &mut app),
     };
     let mut work = FrameWork::new(config)?;
-    let mut robot = RobotCell::new(config, None);
+    let sim_joints = SharedJoints::new();
+    let mut robot = RobotCell::new(config, Some(sim_joints.clone()));
     let fps = config.camera.fps();
     let live = matches!(
         config.camera.source(),
@@ -492,7 +503,7 @@ pub fn run_with_controls(
                 flush_notes(&mut app);
             }
         }
-        let mut source = match open_source(config) {
+        let mut source = match open_source_with_joints(config, &sim_joints) {
             Ok(s) => s,
             Err(e) => {
                 let reason = e.to_string();

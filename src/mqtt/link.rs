@@ -138,6 +138,9 @@ pub enum LinkError {
 }
 
 /// A running link (see the module docs).
+/// Largest MQTT packet sent or received, bytes (the embedded broker takes up to 1 MiB).
+pub const MAX_PACKET_BYTES: usize = 256 * 1024;
+
 pub struct MqttLink {
     client: Client,
     events: Receiver<LinkEvent>,
@@ -177,6 +180,9 @@ impl MqttLink {
             MqttOptions::new(opts.client_id.clone(), opts.url.host.clone(), opts.url.port);
         mqtt.set_keep_alive(opts.keep_alive.max(Duration::from_secs(5)));
         mqtt.set_clean_session(true);
+        // rumqttc's default is 10 kB, and a calibration with its advice is more: a larger
+        // publish would drop the connection (and be sent again, forever).
+        mqtt.set_max_packet_size(MAX_PACKET_BYTES, MAX_PACKET_BYTES);
         if let Some((user, pass)) = &opts.credentials {
             mqtt.set_credentials(user.clone(), pass.clone());
         }

@@ -17,6 +17,7 @@ mod logs;
 mod measure;
 mod mqtt_link;
 mod protocol;
+mod recalibrate;
 mod report;
 mod run;
 mod run_moves;

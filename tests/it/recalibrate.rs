@@ -1,0 +1,514 @@
+//! Field recalibration and the robot watch end to end, with real parts: a scripted UR
+//! controller on loopback TCP ports speaking RTDE and the Dashboard Server (`ur_cell`), the
+//! `sim:` camera rendering the virtual cell with the robot's tool rig at the joints the
+//! controller streams, and a real mosquitto with mosquitto_sub as the independent client.
+//! The run loop is the library's (`run_with_controls`, with a fake button) or the binary's
+//! (the power cuts).
+//!
+//! Every wait has a deadline, every thread and child is stopped at the end: nothing here can
+//! hang CI.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+use cellwatch::app::controls::Controls;
+use cellwatch::app::run::{run_with_controls, RunSummary};
+use cellwatch::app::service::StopSignal;
+use cellwatch::config::run::RunConfig;
+use cellwatch::geometry::Pose;
+use cellwatch::hw::fake::{FakeButton, FakeButtonHandle};
+use cellwatch::store::calibration::CalibrationStore;
+
+use crate::broker::{Broker, Subscriber};
+use crate::support::scratch_dir;
+use crate::ur_cell::{self, IdleScript, UrCell, UrCellConfig, PROGRAM};
+
+const DEVICE: &str = "cell-r";
+
+/// The cell: its directory (rigs, scenario, run config, state), the broker, the controller.
+struct Bench {
+    dir: PathBuf,
+    broker: Broker,
+    ur: UrCell,
+    sub: Subscriber,
+}
+
+impl Bench {
+    /// `scenario_extra`: tables after the scenario's (`[[move]]`); `config_extra`: keys of
+    /// `[robot]` (after `model`), then whole tables.
+    fn new(name: &str, ur: UrCellConfig, scenario_extra: &str, robot_keys: &str, tables: &str) -> Bench {
+        let broker = Broker::start(&format!("{name}_broker"));
+        let dir = scratch_dir(name);
+        let ur = UrCell::start(ur);
+        std::fs::write(dir.join("rigs.toml"), ur_cell::rigs_toml()).unwrap();
+        std::fs::write(
+            dir.join("scenario.toml"),
+            format!(
+                "{}{scenario_extra}",
+                ur_cell::scenario_toml("fps = 10.0\nsupersampling = 1\nnoise_sigma = 2.0\n")
+            ),
+        )
+        .unwrap();
+        let dashboard_port = ur.dashboard_addr.rsplit(':').next().unwrap().to_string();
+        std::fs::write(
+            dir.join("run.toml"),
+            format!(
+                "device_id = \"{DEVICE}\"\nstate_dir = \"state\"\nrigs = \"rigs.toml\"\n\
+                 [camera]\nsource = \"sim:scenario.toml\"\nfps = 10.0\nwidth_px = {}\nheight_px = {}\n\
+                 [world]\nboard = \"world\"\n\
+                 [[component]]\nname = \"{}\"\nboard = \"{}\"\n\
+                 [mqtt]\nurl = \"{}\"\ncommands = true\n\
+                 [robot]\nmodel = \"ur3\"\ndashboard_port = {dashboard_port}\n{robot_keys}\n\
+                 [tool]\nboard = \"tool\"\n\
+                 [joints]\nsource = \"rtde:{}\"\ntimeout_s = 5\n\
+                 [protocol]\nsettle_s = 0.3\nframes_per_pose = 3\nrig_spread_mm = 1.0\nrig_spread_deg = 0.3\n\
+                 {tables}",
+                ur_cell::WIDTH_PX,
+                ur_cell::HEIGHT_PX,
+                ur_cell::COMPONENT,
+                ur_cell::COMPONENT,
+                broker.url(),
+                ur.rtde_addr,
+            ),
+        )
+        .unwrap();
+        let sub = Subscriber::start(broker.port, &format!("cellwatch/{DEVICE}/#"));
+        Bench {
+            dir,
+            broker,
+            ur,
+            sub,
+        }
+    }
+
+    fn config(&self) -> RunConfig {
+        RunConfig::from_file(&self.dir.join("run.toml")).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// The events of `kind`, one per id (QoS 1 may deliver one twice after a reconnect).
+    fn events(&self, kind: &str) -> Vec<serde_json::Value> {
+        let mut out: Vec<serde_json::Value> = Vec::new();
+        for e in self
+            .sub
+            .messages()
+            .iter()
+            .filter(|r| r.topic == format!("cellwatch/{DEVICE}/events"))
+            .filter_map(|r| serde_json::from_str::<serde_json::Value>(&r.payload).ok())
+            .filter(|e| e["type"] == kind)
+        {
+            if !out.iter().any(|o| o["id"] == e["id"]) {
+                out.push(e);
+            }
+        }
+        out
+    }
+
+    /// Waits for the first event of `kind`; the log so far in the message when it does not come.
+    fn wait_event(&self, kind: &str, timeout: Duration, log: &dyn Fn() -> String) -> serde_json::Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(e) = self.events(kind).into_iter().next() {
+                return e;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no {kind} event within {timeout:?}; events: {:?}\nlog:\n{}",
+                self.sub.messages().iter().filter(|r| r.topic.ends_with("/events")).map(|r| r.payload.clone()).collect::<Vec<_>>(),
+                log()
+            );
+            thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn retained(&self, topic: &str) -> Option<serde_json::Value> {
+        self.sub
+            .messages()
+            .iter()
+            .rev()
+            .find(|r| r.topic == format!("cellwatch/{DEVICE}/{topic}"))
+            .and_then(|r| serde_json::from_str(&r.payload).ok())
+    }
+
+    /// A calibration file holding `world_from_base` and `flange_from_tool`.
+    fn write_calibration(&self, name: &str, world_from_base: &Pose, flange_from_tool: &Pose) -> PathBuf {
+        let json = |p: &Pose| {
+            let r = p.rotation.to_rotation_matrix();
+            let m = r.matrix();
+            serde_json::json!({
+                "translation_mm": [p.translation.x, p.translation.y, p.translation.z],
+                "rotation": [[m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]],
+            })
+        };
+        let v = serde_json::json!({
+            "model": "rigid",
+            "usable": true,
+            "base": json(world_from_base),
+            "tool": json(flange_from_tool),
+        });
+        let path = self.dir.join(name);
+        std::fs::write(&path, v.to_string()).unwrap();
+        path
+    }
+}
+
+/// `run` in a thread of this process, with a fake button; its log lines collected.
+struct InProcess {
+    stop: StopSignal,
+    handle: Option<JoinHandle<Result<RunSummary, String>>>,
+    log: Arc<Mutex<Vec<u8>>>,
+}
+
+#[derive(Clone)]
+struct LogWriter(Arc<Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl InProcess {
+    fn start(config: RunConfig) -> (InProcess, FakeButtonHandle) {
+        let button = FakeButton::new();
+        let handle = button.handle();
+        let stop = StopSignal::never();
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let (stop2, writer) = (stop.clone(), LogWriter(log.clone()));
+        let thread = thread::spawn(move || {
+            let subscriber = tracing_subscriber::fmt()
+                .with_writer(move || writer.clone())
+                .with_ansi(false)
+                .finish();
+            tracing::subscriber::with_default(subscriber, || {
+                let controls = Controls::new(Some((Box::new(button), 10)), None, 0);
+                run_with_controls(&config, false, &stop2, Some(controls)).map_err(|e| e.to_string())
+            })
+        });
+        (
+            InProcess {
+                stop,
+                handle: Some(thread),
+                log,
+            },
+            handle,
+        )
+    }
+
+    fn log(&self) -> String {
+        String::from_utf8_lossy(&self.log.lock().unwrap()).into_owned()
+    }
+
+    fn stop(&mut self) -> String {
+        self.stop.request();
+        if let Some(h) = self.handle.take() {
+            let r = h.join().expect("the run thread panicked");
+            if let Err(e) = r {
+                panic!("run failed: {e}\n{}", self.log());
+            }
+        }
+        self.log()
+    }
+}
+
+impl Drop for InProcess {
+    fn drop(&mut self) {
+        self.stop.request();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Holds the button for `hold` (a long press is 3 s).
+fn press(button: &FakeButtonHandle, hold: Duration) {
+    button.press();
+    thread::sleep(hold);
+    button.release();
+}
+
+fn translation_mm(v: &serde_json::Value) -> [f64; 3] {
+    let a = v["translation_mm"].as_array().unwrap();
+    [a[0].as_f64().unwrap(), a[1].as_f64().unwrap(), a[2].as_f64().unwrap()]
+}
+
+fn rotation(v: &serde_json::Value) -> nalgebra::Rotation3<f64> {
+    let r = v["rotation"].as_array().unwrap();
+    let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j].as_f64().unwrap());
+    nalgebra::Rotation3::from_matrix_unchecked(m)
+}
+
+fn distance(a: [f64; 3], p: &Pose) -> f64 {
+    let t = p.translation.vector;
+    ((a[0] - t.x).powi(2) + (a[1] - t.y).powi(2) + (a[2] - t.z).powi(2)).sqrt()
+}
+
+/// The calibration path: `n` stops where the camera sees both rigs.
+fn calibration_controller(path: Vec<Vec<f64>>) -> UrCellConfig {
+    let home = path[0].clone();
+    UrCellConfig {
+        move_s: 0.4,
+        hold_s: 1.6,
+        // Real time: the frame loop renders a 1280 x 720 frame in tens of ms.
+        sample_pause: Duration::from_millis(8),
+        idle: IdleScript::Still {
+            q_rad: home,
+            move_s: 0.4,
+        },
+        ..UrCellConfig::new(path)
+    }
+}
+
+#[test]
+fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
+    let truth = ur_cell::truth_cell();
+    let path = ur_cell::calibration_path(16, 3);
+    let bench = Bench::new(
+        "recalibrate_e2e",
+        calibration_controller(path),
+        "",
+        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
+        "",
+    );
+    // The commissioning calibration is 3 mm off in x: the field recalibration must find the
+    // truth again.
+    let off = Pose::translation(3.0, 0.0, 0.0) * truth.world_from_base;
+    bench.write_calibration("commissioning.json", &off, &truth.flange_from_tool);
+    let config = bench.config();
+    let store = CalibrationStore::open(&config.state_dir);
+    let (mut run, button) = InProcess::start(config.clone());
+    // The layout is established before the press.
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
+    let old = store.load().unwrap().current.unwrap().1;
+    press(&button, Duration::from_millis(3300));
+    let done = bench.wait_event("recalibrated", Duration::from_secs(240), &|| run.log());
+    let log = run.stop();
+    assert!(!log.contains("connection lost"), "{log}");
+    assert!(bench.events("recalibration_failed").is_empty(), "{log}");
+    assert_eq!(done["components"], serde_json::json!([ur_cell::COMPONENT]), "{done}");
+    assert_eq!(bench.events("recalibrated").len(), 1, "{log}");
+    let status = bench.ur.status();
+    assert_eq!(status.plays, 1, "{status:?}");
+    assert_eq!(status.paths_finished, 1, "{status:?}");
+
+    // The new calibration: in the store, on …/calibration, named by the event.
+    let new = store.load().unwrap().current.unwrap().1;
+    assert_ne!(new.id, old.id);
+    assert_eq!(new.source, "field recalibration");
+    let c = &done["calibration"];
+    assert_eq!(c["id"], new.id.as_str(), "{done}");
+    assert_eq!(c["previous_id"], old.id.as_str(), "{done}");
+    let retained = bench.retained("calibration").expect("…/calibration");
+    assert_eq!(retained["id"], new.id.as_str());
+    let base_mm = distance(translation_mm(&retained["base"]), &truth.world_from_base);
+    let base_deg = (rotation(&retained["base"]).transpose() * truth.world_from_base.rotation.to_rotation_matrix())
+        .angle()
+        .to_degrees();
+    let tool_mm = distance(translation_mm(&retained["tool"]), &truth.flange_from_tool);
+    println!(
+        "field recalibration against the truth: base {base_mm:.3} mm, {base_deg:.4} deg; tool \
+         {tool_mm:.3} mm; change against the commissioning calibration {:.3} mm; held-out \
+         {} mm",
+        c["base_change_mm"], c["held_out_rms_mm"]
+    );
+    assert!(base_mm <= 0.3, "base {base_mm:.3} mm from the truth\n{log}");
+    assert!(base_deg <= 0.04, "base {base_deg:.4} deg from the truth\n{log}");
+    assert!(tool_mm <= 0.1, "tool {tool_mm:.3} mm from the truth\n{log}");
+    // The commissioning calibration was 3 mm off: that is the change.
+    assert!((c["base_change_mm"].as_f64().unwrap() - 3.0).abs() < 0.3, "{done}");
+    // The session is kept for the user, and the next recalibration starts afresh.
+    let last = config.state_dir.join("recalibration/last-session");
+    assert!(last.join("session.toml").is_file(), "{log}");
+    assert!(!config.state_dir.join("recalibration/session").exists());
+}
+
+#[test]
+fn a_path_that_cannot_determine_the_base_fails_the_gate_and_keeps_the_old_calibration() {
+    let truth = ur_cell::truth_cell();
+    // Only the last wrist joint turns: the base is not determined.
+    let start = ur_cell::calibration_path(1, 5).remove(0);
+    let path: Vec<Vec<f64>> = (0..6)
+        .map(|k| {
+            let mut q = start.clone();
+            q[5] += 0.25 * k as f64 - 0.6;
+            q
+        })
+        .collect();
+    let bench = Bench::new(
+        "recalibrate_gate",
+        calibration_controller(path),
+        "",
+        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
+        "",
+    );
+    bench.write_calibration("commissioning.json", &truth.world_from_base, &truth.flange_from_tool);
+    let config = bench.config();
+    let store = CalibrationStore::open(&config.state_dir);
+    let (mut run, button) = InProcess::start(config.clone());
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
+    let old = store.load().unwrap().current.unwrap().1;
+    press(&button, Duration::from_millis(3300));
+    let failed = bench.wait_event("recalibration_failed", Duration::from_secs(180), &|| run.log());
+    let log = run.stop();
+    let reason = failed["reason"].as_str().unwrap();
+    println!("recalibration_failed: {reason}");
+    assert!(reason.contains("not determined"), "{reason}\n{log}");
+    assert!(
+        ["x0", "y0", "z0"].iter().any(|p| reason.contains(&format!("parameter {p} "))),
+        "{reason}"
+    );
+    assert!(bench.events("recalibrated").is_empty());
+    assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id);
+    assert_eq!(bench.retained("calibration").unwrap()["id"], old.id.as_str());
+}
+
+#[test]
+fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
+    let truth = ur_cell::truth_cell();
+    let stops = ur_cell::calibration_path(6, 11);
+    let controller = UrCellConfig {
+        move_s: 0.4,
+        hold_s: 1.2,
+        sample_pause: Duration::from_millis(8),
+        idle: IdleScript::Cycle {
+            stops: stops.clone(),
+            move_s: 0.4,
+            hold_s: 1.2,
+        },
+        ..UrCellConfig::new(stops)
+    };
+    // The base moves 2 mm in y at 40 s of the scenario's clock (frame time).
+    let bench = Bench::new(
+        "recalibrate_robot_moved",
+        controller,
+        "[[move]]\nat_s = 40.0\nrig = \"robot\"\ntranslation_mm = [0.0, 2.0, 0.0]\n",
+        "calibration = \"commissioning.json\"\nthreshold_mm = 1.0",
+        "",
+    );
+    bench.write_calibration("commissioning.json", &truth.world_from_base, &truth.flange_from_tool);
+    let (mut run, _button) = InProcess::start(bench.config());
+    let moved = bench.wait_event("robot_moved", Duration::from_secs(240), &|| run.log());
+    let state_before = bench
+        .sub
+        .messages()
+        .iter()
+        .filter(|r| r.topic.ends_with("/robot/state"))
+        .count();
+    let log = run.stop();
+    assert_eq!(bench.events("robot_moved").len(), 1, "{log}");
+    let d = moved["distance_mm"].as_f64().unwrap();
+    let offset = moved["offset_mm"].as_array().unwrap();
+    let (ox, oy, oz) = (
+        offset[0].as_f64().unwrap(),
+        offset[1].as_f64().unwrap(),
+        offset[2].as_f64().unwrap(),
+    );
+    let error_mm = (ox.powi(2) + (oy - 2.0).powi(2) + oz.powi(2)).sqrt();
+    println!("robot_moved: {d:.3} mm, offset ({ox:.3}, {oy:.3}, {oz:.3}) mm: {error_mm:.3} mm from the 2 mm truth");
+    assert!(error_mm <= 0.5, "{moved}\n{log}");
+    assert!(state_before > 0, "no …/robot/state before the event");
+    assert!(bench.events("returned").is_empty(), "{log}");
+    assert!(log.contains("robot_moved robot"), "{log}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Power cuts: the binary, killed
+
+fn spawn_run(bench: &Bench, tag: &str) -> (Child, PathBuf) {
+    let log = bench.dir.join(format!("{tag}.log"));
+    let child = Command::new(env!("CARGO_BIN_EXE_cellwatch"))
+        .args(["run", "--config"])
+        .arg(bench.dir.join("run.toml"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
+        .spawn()
+        .expect("cellwatch run");
+    (child, log)
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+/// Complete pose rows in a session's poses.csv.
+fn pose_rows(session: &Path) -> usize {
+    read(&session.join("poses.csv"))
+        .lines()
+        .skip(1)
+        .filter(|l| !l.is_empty())
+        .count()
+}
+
+fn request_recalibrate(bench: &Bench, id: &str) {
+    let status = Command::new("mosquitto_pub")
+        .args(["-h", "127.0.0.1", "-p", &bench.broker.port.to_string(), "-q", "1", "-t"])
+        .arg(format!("cellwatch/{DEVICE}/request/recalibrate"))
+        .arg("-m")
+        .arg(format!("{{\"request_id\":\"{id}\"}}"))
+        .status()
+        .expect("mosquitto_pub");
+    assert!(status.success());
+}
+
+#[test]
+fn a_power_cut_while_recording_keeps_the_old_calibration_and_the_session_resumes() {
+    let truth = ur_cell::truth_cell();
+    let path = ur_cell::calibration_path(12, 7);
+    let bench = Bench::new(
+        "recalibrate_power_cut",
+        calibration_controller(path),
+        "",
+        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
+        "",
+    );
+    let off = Pose::translation(0.0, 2.0, 0.0) * truth.world_from_base;
+    bench.write_calibration("commissioning.json", &off, &truth.flange_from_tool);
+    let config = bench.config();
+    let session = config.state_dir.join("recalibration/session");
+    let store = CalibrationStore::open(&config.state_dir);
+
+    let (mut child, log) = spawn_run(&bench, "first");
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| read(&log));
+    let old = store.load().unwrap().current.unwrap().1;
+    request_recalibrate(&bench, "r1");
+    // Killed once the session holds 4 poses (12 rows), mid-path.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while pose_rows(&session) < 12 {
+        assert!(Instant::now() < deadline, "no 4 poses recorded\n{}", read(&log));
+        thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    let _ = child.wait();
+    let rows_at_kill = pose_rows(&session);
+    assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id, "{}", read(&log));
+    assert!(bench.events("recalibrated").is_empty());
+
+    // Restarted: the old calibration is in force; a new recalibration continues the session.
+    let (mut child, log2) = spawn_run(&bench, "second");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !read(&log2).contains("calibration in force") {
+        assert!(Instant::now() < deadline, "{}", read(&log2));
+        thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id);
+    request_recalibrate(&bench, "r2");
+    let done = bench.wait_event("recalibrated", Duration::from_secs(240), &|| read(&log2));
+    let _ = child.kill();
+    let _ = child.wait();
+    let text = read(&log2);
+    let resumed = format!("continuing the session: {} poses stored", rows_at_kill / 3);
+    assert!(text.contains(&resumed), "expected '{resumed}' in:\n{text}");
+    let new = store.load().unwrap().current.unwrap().1;
+    assert_eq!(done["calibration"]["id"], new.id.as_str());
+    assert_ne!(new.id, old.id);
+    // Every stop of the path once: the resumed poses were not recorded twice.
+    let last = config.state_dir.join("recalibration/last-session");
+    assert_eq!(pose_rows(&last), 12 * 3, "{text}");
+}
