@@ -122,7 +122,19 @@ impl Gate {
                 Some(_) => {}
             }
         }
+        // A pair with a parameter that already failed says nothing more (and an undetermined
+        // parameter's numbers are not correlations).
+        let failed_before: Vec<&str> = s
+            .parameters
+            .iter()
+            .filter(|p| failures.iter().any(|f| f.contains(&format!("parameter {} ", p.name))))
+            .map(|p| p.name)
+            .collect();
         for (i, j, r) in s.covariance.strong_correlations() {
+            let n = &s.covariance.names;
+            if failed_before.contains(&n[i]) || failed_before.contains(&n[j]) {
+                continue;
+            }
             if !within(r.abs(), self.max_correlation) {
                 let n = &s.covariance.names;
                 failures.push(format!(

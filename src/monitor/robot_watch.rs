@@ -174,7 +174,68 @@ impl RobotWatch {
         }
         // Capacity checked above.
         let _ = self.recent.push_back((model, measured));
-        let now = fit_base(self.recent.iter(), &self.world_from_base);
+        self.estimate();
+        let o = self.options.clone();
+        let angle_deg = self.state.angle_deg;
+        let beyond = self.state.distance_mm > o.threshold_mm || angle_deg > o.threshold_deg;
+        let within = self.state.distance_mm <= o.hysteresis * o.threshold_mm
+            && angle_deg <= o.hysteresis * o.threshold_deg;
+        let contrary = if self.state.moved { within } else { beyond };
+        self.contrary = if contrary { self.contrary + 1 } else { 0 };
+        if self.contrary < o.persist_stops {
+            return None;
+        }
+        self.contrary = 0;
+        self.state.moved = !self.state.moved;
+        // The stops before the change show the base where it was: the event's shift (and the
+        // watch from now on) is solved from the stops since the change alone, not blended with
+        // those before it.
+        for _ in 0..self.change_point(o.persist_stops) {
+            self.recent.pop_front();
+        }
+        self.estimate();
+        Some(if self.state.moved {
+            RobotEvent::Moved(self.state)
+        } else {
+            RobotEvent::Returned(self.state)
+        })
+    }
+}
+
+impl RobotWatch {
+    /// Where among the recent stops the base changed: the split into an earlier and a later
+    /// run (the later of at least `min_tail` stops) whose tool position differences from the
+    /// calibration's prediction scatter least about their two means (a least-squares change
+    /// point). Returns how many stops come before the change.
+    fn change_point(&self, min_tail: usize) -> usize {
+        let r: heapless::Vec<Vector3<f64>, MAX_RECENT_STOPS> = self
+            .recent
+            .iter()
+            .map(|(m, w)| w - (self.world_from_base * nalgebra::Point3::from(*m)).coords)
+            .collect();
+        let scatter = |part: &[Vector3<f64>]| {
+            if part.is_empty() {
+                return 0.0;
+            }
+            let mean = part.iter().sum::<Vector3<f64>>() / part.len() as f64;
+            part.iter().map(|x| (x - mean).norm_squared()).sum::<f64>()
+        };
+        let last = r.len().saturating_sub(min_tail.max(1));
+        (0..=last)
+            .min_by(|a, b| {
+                let cost = |j: usize| scatter(&r[..j]) + scatter(&r[j..]);
+                cost(*a).total_cmp(&cost(*b))
+            })
+            .unwrap_or(0)
+    }
+
+    /// The base solved from the recent stops, into the state (the status is kept).
+    fn estimate(&mut self) {
+        let now = fit_base(
+            self.recent.iter(),
+            &self.world_from_base,
+            self.options.threshold_mm / 4.0,
+        );
         let offset = now.translation.vector - self.world_from_base.translation.vector;
         let angle_deg = (now.rotation * self.world_from_base.rotation.inverse())
             .angle()
@@ -188,46 +249,44 @@ impl RobotWatch {
             noise_mm,
             stops: self.recent.len(),
         };
-        let o = &self.options;
-        let beyond = self.state.distance_mm > o.threshold_mm || angle_deg > o.threshold_deg;
-        let within = self.state.distance_mm <= o.hysteresis * o.threshold_mm
-            && angle_deg <= o.hysteresis * o.threshold_deg;
-        let contrary = if self.state.moved { within } else { beyond };
-        self.contrary = if contrary { self.contrary + 1 } else { 0 };
-        if self.contrary < o.persist_stops {
-            return None;
-        }
-        self.contrary = 0;
-        self.state.moved = !self.state.moved;
-        Some(if self.state.moved {
-            RobotEvent::Moved(self.state)
-        } else {
-            RobotEvent::Returned(self.state)
-        })
     }
 }
 
+/// A stop's tool position noise assumed when judging whether the stops fix the base's
+/// rotation, mm (a rendered 1280 x 720 cell gives 0.1 to 0.2).
+const STOP_NOISE_MM: f64 = 0.5;
+
 /// world_from_base from (point in base, point in world) pairs: the rigid fit when the points
-/// span a plane, else the translation alone with `calibrated`'s rotation.
+/// fix the rotation well enough, else the translation alone with `calibrated`'s rotation.
+/// "Well enough": the rotation's uncertainty from the points' spread (about the worst axis,
+/// `STOP_NOISE_MM` / sqrt of the spread across it) moves the base origin, `lever` mm away from
+/// the points, by at most `max_origin_noise_mm`. Stops close together (a production program
+/// in a small area) fix the translation well and the rotation badly: a 3-stop rigid fit put a
+/// still base 2.5 mm and 0.2 deg off in the rendered cell.
 fn fit_base<'a>(
     pairs: impl Iterator<Item = &'a (Vector3<f64>, Vector3<f64>)> + Clone,
     calibrated: &Pose,
+    max_origin_noise_mm: f64,
 ) -> Pose {
     let n = pairs.clone().count().max(1) as f64;
     let model_mean: Vector3<f64> = pairs.clone().map(|p| p.0).sum::<Vector3<f64>>() / n;
     let world_mean: Vector3<f64> = pairs.clone().map(|p| p.1).sum::<Vector3<f64>>() / n;
     let mut cross = Matrix3::zeros();
+    let mut scatter = Matrix3::zeros();
     for (m, w) in pairs {
         cross += (w - world_mean) * (m - model_mean).transpose();
+        scatter += (m - model_mean) * (m - model_mean).transpose();
     }
     let svd = cross.svd(true, true);
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
         return translation_only(&model_mean, &world_mean, calibrated);
     };
-    let mut singular = svd.singular_values;
-    singular.as_mut_slice().sort_by(|a, b| b.total_cmp(a));
-    // Stops on a line (or one stop) leave the rotation about that line undetermined.
-    if !(singular[1] > 1e-6 * singular[0].max(1e-12) && singular[1] > 1.0) {
+    let mut spread = scatter.symmetric_eigenvalues();
+    spread.as_mut_slice().sort_by(|a, b| b.total_cmp(a));
+    // About the axis of the largest spread the rotation is fixed by the other two.
+    let rotation_sigma_rad = STOP_NOISE_MM / (spread[1] + spread[2]).max(1e-12).sqrt();
+    let lever_mm = model_mean.norm();
+    if rotation_sigma_rad * lever_mm > max_origin_noise_mm {
         return translation_only(&model_mean, &world_mean, calibrated);
     }
     let mut d = Matrix3::identity();
@@ -426,12 +485,27 @@ mod tests {
             .iter()
             .map(|m| (*m, (now * nalgebra::Point3::from(*m)).coords))
             .collect();
-        let fit = fit_base(pairs.iter(), &calibrated);
+        let fit = fit_base(pairs.iter(), &calibrated, 0.375);
         assert!((fit.translation.vector - now.translation.vector).norm() < 1e-9);
         assert!((fit.rotation * now.rotation.inverse()).angle() < 1e-12);
         // One stop: the rotation cannot be told, the translation is solved with the calibrated one.
-        let fit = fit_base(pairs[..1].iter(), &now);
+        let fit = fit_base(pairs[..1].iter(), &now, 0.375);
         assert!((fit.translation.vector - now.translation.vector).norm() < 1e-9);
+        // Stops within 30 mm of each other, 400 mm from the base: their rotation would move the
+        // base origin by several tenths of a mm per 0.5 mm of noise; the translation alone is
+        // solved, with the calibrated rotation.
+        let shifted = Pose::from_parts(Translation3::new(0.0, 2.0, 0.0), UnitQuaternion::identity());
+        let clustered: Vec<(Vector3<f64>, Vector3<f64>)> = [
+            Vector3::new(400.0, 0.0, 100.0),
+            Vector3::new(420.0, 15.0, 100.0),
+            Vector3::new(405.0, 30.0, 110.0),
+        ]
+        .iter()
+        .map(|m| (*m, (shifted * nalgebra::Point3::from(*m)).coords + Vector3::new(0.2, 0.0, -0.2)))
+        .collect();
+        let fit = fit_base(clustered.iter(), &calibrated, 0.25);
+        assert_eq!(fit.rotation, calibrated.rotation);
+        assert!((fit.translation.vector - Vector3::new(0.2, 2.0, -0.2)).norm() < 1e-9);
     }
 
     #[test]

@@ -52,7 +52,10 @@ impl Bench {
             ),
         )
         .unwrap();
-        let dashboard_port = ur.dashboard_addr.rsplit(':').next().unwrap().to_string();
+        let dashboard_port = match robot_keys.contains("program") {
+            true => format!("dashboard_port = {}", ur.dashboard_addr.rsplit(':').next().unwrap()),
+            false => String::new(),
+        };
         std::fs::write(
             dir.join("run.toml"),
             format!(
@@ -61,7 +64,7 @@ impl Bench {
                  [world]\nboard = \"world\"\n\
                  [[component]]\nname = \"{}\"\nboard = \"{}\"\n\
                  [mqtt]\nurl = \"{}\"\ncommands = true\n\
-                 [robot]\nmodel = \"ur3\"\ndashboard_port = {dashboard_port}\n{robot_keys}\n\
+                 [robot]\nmodel = \"ur3\"\n{dashboard_port}\n{robot_keys}\n\
                  [tool]\nboard = \"tool\"\n\
                  [joints]\nsource = \"rtde:{}\"\ntimeout_s = 5\n\
                  [protocol]\nsettle_s = 0.3\nframes_per_pose = 3\nrig_spread_mm = 1.0\nrig_spread_deg = 0.3\n\
@@ -401,6 +404,17 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
         .filter(|r| r.topic.ends_with("/robot/state"))
         .count();
     let log = run.stop();
+    // Before the event the still robot's estimated shift stayed small.
+    let largest_before = bench
+        .sub
+        .messages()
+        .iter()
+        .filter(|r| r.topic.ends_with("/robot/state"))
+        .filter_map(|r| serde_json::from_str::<serde_json::Value>(&r.payload).ok())
+        .take_while(|s| s["status"] == "ok")
+        .map(|s| s["distance_mm"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    println!("robot/state before robot_moved: largest shift {largest_before:.3} mm");
     assert_eq!(bench.events("robot_moved").len(), 1, "{log}");
     let d = moved["distance_mm"].as_f64().unwrap();
     let offset = moved["offset_mm"].as_array().unwrap();
