@@ -372,6 +372,43 @@ fn a_path_that_cannot_determine_the_base_fails_the_gate_and_keeps_the_old_calibr
 }
 
 #[test]
+fn a_second_long_press_cancels_stops_the_program_and_keeps_the_old_calibration() {
+    let truth = ur_cell::truth_cell();
+    let bench = Bench::new(
+        "recalibrate_cancel",
+        calibration_controller(ur_cell::calibration_path(12, 9)),
+        "",
+        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
+        "",
+    );
+    bench.write_calibration("commissioning.json", &truth.world_from_base, &truth.flange_from_tool);
+    let config = bench.config();
+    let store = CalibrationStore::open(&config.state_dir);
+    let session = config.state_dir.join("recalibration/session");
+    let (mut run, button) = InProcess::start(config.clone());
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
+    let old = store.load().unwrap().current.unwrap().1;
+    press(&button, Duration::from_millis(3300));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while pose_rows(&session) < 6 {
+        assert!(Instant::now() < deadline, "no 2 poses recorded\n{}", run.log());
+        thread::sleep(Duration::from_millis(50));
+    }
+    press(&button, Duration::from_millis(3300));
+    let failed = bench.wait_event("recalibration_failed", Duration::from_secs(30), &|| run.log());
+    // The program is stopped through the Dashboard Server.
+    let stopped = bench.ur.wait_until(Duration::from_secs(10), |s| s.stopped_by_client >= 1);
+    let log = run.stop();
+    assert!(stopped.is_some(), "the program was not stopped: {:?}\n{log}", bench.ur.status());
+    let reason = failed["reason"].as_str().unwrap();
+    assert!(reason.contains("cancelled by the button while recording"), "{reason}");
+    assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id);
+    // The partial session stays for the next recalibration to continue.
+    assert!(pose_rows(&session) >= 6);
+    assert!(bench.events("recalibrated").is_empty());
+}
+
+#[test]
 fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
     let truth = ur_cell::truth_cell();
     let stops = ur_cell::calibration_path(6, 11);
