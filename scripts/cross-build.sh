@@ -13,7 +13,8 @@
 #   `apt-get install libopencv-dev:arm64` instead: the arm64 -dev packages are not
 #   co-installable with the amd64 ones, so apt removes the native OpenCV and the native
 #   build breaks.
-# - build: `cargo build --release --target aarch64-unknown-linux-gnu`, with the opencv
+# - build: `cargo build --release --target aarch64-unknown-linux-gnu --features libcamera`
+#   (the Raspberry Pi camera path; CELLWATCH_CROSS_FEATURES overrides, "" for none), with the opencv
 #   crate pointed at the sysroot (OPENCV_INCLUDE_PATHS, OPENCV_LINK_PATHS, OPENCV_LINK_LIBS;
 #   the binding generator's clang parses the sysroot's OpenCV headers), the C++ glue and
 #   `ring` compiled by the cross compilers, and the linker finding the sysroot's libraries.
@@ -49,7 +50,11 @@ opencv_libs=(opencv_core opencv_imgproc opencv_calib3d opencv_features2d opencv_
 # (its dependencies are every OpenCV -dev package): only its aruco headers are needed, and
 # the contrib runtime library comes with all its dependencies.
 sysroot_packages=(libopencv-core-dev libopencv-imgproc-dev libopencv-calib3d-dev
-  libopencv-features2d-dev libopencv-flann-dev libopencv-contrib406 libc6 libstdc++6 libgcc-s1)
+  libopencv-features2d-dev libopencv-flann-dev libopencv-contrib406 libc6 libstdc++6 libgcc-s1
+  libcamera-dev)
+# The cargo features of the arm64 build: libcamera for the Raspberry Pi cameras (Debian 12's
+# libcamera 0.0.3, which the libcamera crate 0.3 builds against).
+features=${CELLWATCH_CROSS_FEATURES-libcamera}
 sysroot_headers_only=(libopencv-contrib-dev)
 
 nice_run() { nice -n 19 "$@"; }
@@ -107,6 +112,11 @@ sysroot_alternatives() {
 
 step_sysroot() {
   command -v apt-get >/dev/null || die "apt-get is needed to fetch the arm64 packages"
+  # A sysroot of an older version of this script (without libcamera) is fetched again.
+  if [ -f "$sysroot/.complete" ] && [ ! -f "$sysroot/usr/lib/$multiarch/pkgconfig/libcamera.pc" ]; then
+    say "the sysroot lacks libcamera: fetching it again"
+    rm -f "$sysroot/.complete"
+  fi
   if [ -f "$sysroot/.complete" ]; then
     say "sysroot present: $sysroot (delete it to fetch again)"
     sysroot_alternatives "$sysroot"
@@ -193,8 +203,10 @@ step_build() {
   export PKG_CONFIG_ALLOW_CROSS=1
   export PKG_CONFIG_SYSROOT_DIR=$sysroot
   export PKG_CONFIG_LIBDIR=$libdir/pkgconfig:$sysroot/usr/share/pkgconfig
-  say "cargo build --release --target $target (nice 19)"
-  nice_run cargo build --release --locked --target "$target" --bin cellwatch
+  local feature_args=()
+  [ -z "$features" ] || feature_args=(--features "$features")
+  say "cargo build --release --target $target ${feature_args[*]} (nice 19)"
+  nice_run cargo build --release --locked --target "$target" --bin cellwatch "${feature_args[@]}"
   say "built: $(file -b "$cross_bin")"
 }
 
