@@ -535,8 +535,14 @@ impl Appliance {
         unix_s: f64,
     ) -> Result<(), ApplianceError> {
         let outcome = match result {
+            // A result that comes after a cancel is not put in force by a later install.
             Ok(record) => {
-                self.pending_install = Some(record);
+                if matches!(
+                    self.recalibration.phase(),
+                    crate::protocol::recalibration::Phase::Solving { .. }
+                ) {
+                    self.pending_install = Some(record);
+                }
                 SolveOutcome::Passed
             }
             Err(reason) => SolveOutcome::Failed(reason),
