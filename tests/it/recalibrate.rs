@@ -268,23 +268,31 @@ fn calibration_controller(path: Vec<Vec<f64>>) -> UrCellConfig {
     }
 }
 
-#[test]
-fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
-    let truth = ur_cell::truth_cell();
-    let path = ur_cell::calibration_path(16, 3);
+/// A cell whose robot runs `path` when the calibration program plays, commissioned with
+/// `world_from_base` (and the true tool) in `[robot] calibration`: the bench, its config and
+/// its calibration store.
+fn commissioned(name: &str, path: Vec<Vec<f64>>, world_from_base: &Pose) -> (Bench, RunConfig, CalibrationStore) {
     let bench = Bench::new(
-        "recalibrate_e2e",
+        name,
         calibration_controller(path),
         "",
         &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
         "",
     );
+    bench.write_calibration("commissioning.json", world_from_base, &ur_cell::truth_cell().flange_from_tool);
+    let config = bench.config();
+    let store = CalibrationStore::open(&config.state_dir);
+    (bench, config, store)
+}
+
+#[test]
+fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
+    let truth = ur_cell::truth_cell();
     // The commissioning calibration is 3 mm off in x: the field recalibration must find the
     // truth again.
     let off = Pose::translation(3.0, 0.0, 0.0) * truth.world_from_base;
-    bench.write_calibration("commissioning.json", &off, &truth.flange_from_tool);
-    let config = bench.config();
-    let store = CalibrationStore::open(&config.state_dir);
+    let (bench, config, store) =
+        commissioned("recalibrate_e2e", ur_cell::calibration_path(16, 3), &off);
     let (mut run, button) = InProcess::start(config.clone());
     // The layout is established before the press.
     bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
@@ -343,16 +351,7 @@ fn a_path_that_cannot_determine_the_base_fails_the_gate_and_keeps_the_old_calibr
             q
         })
         .collect();
-    let bench = Bench::new(
-        "recalibrate_gate",
-        calibration_controller(path),
-        "",
-        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
-        "",
-    );
-    bench.write_calibration("commissioning.json", &truth.world_from_base, &truth.flange_from_tool);
-    let config = bench.config();
-    let store = CalibrationStore::open(&config.state_dir);
+    let (bench, config, store) = commissioned("recalibrate_gate", path, &truth.world_from_base);
     let (mut run, button) = InProcess::start(config.clone());
     bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
     let old = store.load().unwrap().current.unwrap().1;
@@ -374,16 +373,11 @@ fn a_path_that_cannot_determine_the_base_fails_the_gate_and_keeps_the_old_calibr
 #[test]
 fn a_second_long_press_cancels_stops_the_program_and_keeps_the_old_calibration() {
     let truth = ur_cell::truth_cell();
-    let bench = Bench::new(
+    let (bench, config, store) = commissioned(
         "recalibrate_cancel",
-        calibration_controller(ur_cell::calibration_path(12, 9)),
-        "",
-        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
-        "",
+        ur_cell::calibration_path(12, 9),
+        &truth.world_from_base,
     );
-    bench.write_calibration("commissioning.json", &truth.world_from_base, &truth.flange_from_tool);
-    let config = bench.config();
-    let store = CalibrationStore::open(&config.state_dir);
     let session = config.state_dir.join("recalibration/session");
     let (mut run, button) = InProcess::start(config.clone());
     bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
@@ -511,19 +505,10 @@ fn request_recalibrate(bench: &Bench, id: &str) {
 #[test]
 fn a_power_cut_while_recording_keeps_the_old_calibration_and_the_session_resumes() {
     let truth = ur_cell::truth_cell();
-    let path = ur_cell::calibration_path(12, 7);
-    let bench = Bench::new(
-        "recalibrate_power_cut",
-        calibration_controller(path),
-        "",
-        &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
-        "",
-    );
     let off = Pose::translation(0.0, 2.0, 0.0) * truth.world_from_base;
-    bench.write_calibration("commissioning.json", &off, &truth.flange_from_tool);
-    let config = bench.config();
+    let (bench, config, store) =
+        commissioned("recalibrate_power_cut", ur_cell::calibration_path(12, 7), &off);
     let session = config.state_dir.join("recalibration/session");
-    let store = CalibrationStore::open(&config.state_dir);
 
     let (mut child, log) = spawn_run(&bench, "first");
     bench.wait_event("reference_established", Duration::from_secs(60), &|| read(&log));
