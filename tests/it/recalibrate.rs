@@ -435,17 +435,19 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
         .filter(|r| r.topic.ends_with("/robot/state"))
         .count();
     let log = run.stop();
-    // Before the event the still robot's estimated shift stayed small.
+    // The first 6 still stops come within about 12 s, long before the move at 40 s of the
+    // scenario's clock (frames are processed faster than 10 per s): the still robot's estimate.
     let largest_before = bench
         .sub
         .messages()
         .iter()
         .filter(|r| r.topic.ends_with("/robot/state"))
         .filter_map(|r| serde_json::from_str::<serde_json::Value>(&r.payload).ok())
-        .take_while(|s| s["status"] == "ok")
+        .take(6)
         .map(|s| s["distance_mm"].as_f64().unwrap())
         .fold(0.0, f64::max);
-    println!("robot/state before robot_moved: largest shift {largest_before:.3} mm");
+    println!("robot/state of the first 6 still stops: largest shift {largest_before:.3} mm");
+    assert!(largest_before < 0.5, "{largest_before} mm\n{log}");
     assert_eq!(bench.events("robot_moved").len(), 1, "{log}");
     let d = moved["distance_mm"].as_f64().unwrap();
     let offset = moved["offset_mm"].as_array().unwrap();
