@@ -173,7 +173,9 @@ step_sysroot() {
   say "sysroot: $n arm64 packages unpacked into $sysroot ($(du -sh "$sysroot" | cut -f1))"
 }
 
-step_build() {
+# In a subshell: its cross environment (OpenCV in the sysroot, the cross compilers) must not
+# reach the native builds of the later steps.
+step_build() (
   [ -f "$sysroot/.complete" ] || die "no sysroot at $sysroot: run the sysroot step first"
   local libdir=$sysroot/usr/lib/$multiarch
   local l
@@ -200,15 +202,17 @@ step_build() {
   # its libc.so linker script are read inside it); the libraries need each other at link time
   # (-rpath-link), not at run time.
   export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUSTFLAGS="-C link-arg=--sysroot=$sysroot -C link-arg=-Wl,-rpath-link,$libdir"
+  # pkg-config (libcamera) looks in the sysroot for the target only: the libcamera crate's
+  # build script links libcamera-sys for the host, against the host's libcamera.
   export PKG_CONFIG_ALLOW_CROSS=1
-  export PKG_CONFIG_SYSROOT_DIR=$sysroot
-  export PKG_CONFIG_LIBDIR=$libdir/pkgconfig:$sysroot/usr/share/pkgconfig
+  export PKG_CONFIG_SYSROOT_DIR_aarch64_unknown_linux_gnu=$sysroot
+  export PKG_CONFIG_LIBDIR_aarch64_unknown_linux_gnu=$libdir/pkgconfig:$sysroot/usr/share/pkgconfig
   local feature_args=()
   [ -z "$features" ] || feature_args=(--features "$features")
   say "cargo build --release --target $target ${feature_args[*]} (nice 19)"
   nice_run cargo build --release --locked --target "$target" --bin cellwatch "${feature_args[@]}"
   say "built: $(file -b "$cross_bin")"
-}
+)
 
 step_emulate() {
   [ -x "$cross_bin" ] || die "no cross-built binary at $cross_bin: run the build step first"
