@@ -98,10 +98,15 @@ fn temp_files(dir: &Path, pid: Option<u32>) -> usize {
 /// One child run killed after `delay`; returns the last version it reported stored (0: none)
 /// and the child's process id.
 fn write_and_kill(exe: &Path, dir: &PathBuf, delay: Duration) -> (u64, u32) {
+    write_and_kill_with(WRITER, exe, dir, delay)
+}
+
+/// [`write_and_kill`] with the writer test `writer`.
+fn write_and_kill_with(writer: &str, exe: &Path, dir: &PathBuf, delay: Duration) -> (u64, u32) {
     let mut child = Command::new(exe)
         .args([
             "--exact",
-            WRITER,
+            writer,
             "--ignored",
             "--nocapture",
             "--test-threads=1",
@@ -236,4 +241,89 @@ fn two_hundred_sigkills_during_store_writes_leave_the_old_or_the_new_version() {
         kills_in_write >= 20 && kills_new >= 20,
         "{kills_in_write} kills inside a write, {kills_new} after a rename: the kills miss the writes"
     );
+}
+
+// ---------------------------------------------------------------------------------------------
+// The calibration in force under SIGKILL: a field recalibration's install cut by a power cut
+
+const CALIBRATION_WRITER: &str = "store_kill::calibration_writer_installs_until_killed";
+
+/// Calibration number `n`: its base x is `n` mm, so a record tells which one it is.
+fn calibration_record(n: u64) -> cellwatch::store::calibration::CalibrationRecord {
+    let result = serde_json::json!({
+        "model": "rigid",
+        "usable": true,
+        "base": {"translation_mm": [n as f64, 554.9, -461.2],
+                 "rotation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]},
+        "tool": {"translation_mm": [-0.9, 0.3, 67.2]},
+        "pad": "x".repeat(payload_len(n)),
+    });
+    cellwatch::store::calibration::CalibrationRecord::new(
+        result,
+        "2026-12-13T12:00:00Z".into(),
+        "field recalibration".into(),
+        None,
+    )
+    .unwrap()
+}
+
+fn calibration_number(r: &cellwatch::store::calibration::CalibrationRecord) -> u64 {
+    let (world_from_base, _) = r.transforms().unwrap();
+    world_from_base.translation.x.round() as u64
+}
+
+#[test]
+#[ignore = "the writer child of store_kill; run by the calibration kill test"]
+fn calibration_writer_installs_until_killed() {
+    let Some(dir) = std::env::var_os(DIR_VAR) else {
+        return;
+    };
+    let store = cellwatch::store::calibration::CalibrationStore::open(Path::new(&dir));
+    let deadline = Instant::now() + Duration::from_secs(20);
+    println!("writing");
+    while Instant::now() < deadline {
+        let next = store
+            .load()
+            .unwrap()
+            .current
+            .map_or(1, |(_, r)| calibration_number(&r) + 1);
+        store.install(&calibration_record(next)).unwrap();
+        println!("stored {next}");
+    }
+}
+
+#[test]
+fn sigkills_during_calibration_installs_leave_the_old_or_the_new_calibration_in_force() {
+    let exe = std::env::current_exe().unwrap();
+    let dir = scratch_dir("store_kill_calibration");
+    let store = cellwatch::store::calibration::CalibrationStore::open(&dir);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+    let mut in_force = 0u64;
+    let (mut old, mut new) = (0, 0);
+    for kill in 0..40 {
+        let delay = Duration::from_micros(rng.gen_range(0..=30_000));
+        let (reported, _) = write_and_kill_with(CALIBRATION_WRITER, &exe, &dir, delay);
+        let reported = reported.max(in_force);
+        let loaded = store.load().unwrap();
+        assert!(loaded.skipped.is_empty(), "kill {kill}: {:?}", loaded.skipped);
+        let Some((_, record)) = loaded.current else {
+            assert_eq!(reported, 0, "kill {kill}: no calibration in force after {reported}");
+            old += 1;
+            continue;
+        };
+        let n = calibration_number(&record);
+        assert_eq!(record, calibration_record(n), "kill {kill}: calibration {n} is not whole");
+        assert!(
+            n == reported || n == reported + 1,
+            "kill {kill}: calibration {n} in force, the writer had installed {reported}"
+        );
+        if n == reported {
+            old += 1;
+        } else {
+            new += 1;
+        }
+        in_force = n;
+    }
+    println!("40 kills during calibration installs: {old} left the old calibration in force, {new} the new one");
+    assert!(in_force > 0, "the writer never installed a calibration");
 }
