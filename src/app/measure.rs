@@ -381,7 +381,7 @@ pub fn open_joints(
     timeout: Duration,
     clock: SharedClock,
     tag: &str,
-) -> Result<Box<dyn JointSource>, JointError> {
+) -> Result<Box<dyn JointSource + Send>, JointError> {
     Ok(match spec {
         JointSourceSpec::Rtde { addr } => Box::new(RtdeClient::connect_with_clock(
             addr,

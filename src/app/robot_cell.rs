@@ -38,7 +38,7 @@ use crate::config::robot_cell::RobotSetup;
 use crate::config::MeasureConfig;
 use crate::geometry::Pose;
 use crate::joints::dashboard::{DashboardClient, DashboardError, DashboardOptions, RunOptions, Wait};
-use crate::joints::{JointSample, JointSource, NextSample};
+use crate::joints::{JointError, JointSample, JointSource, NextSample};
 use crate::protocol::recalibration::{Action, Input};
 use crate::protocol::robot_stops::StopDetector;
 use crate::robot::RobotModel;
@@ -85,7 +85,10 @@ pub struct RobotCell {
     session_dir: PathBuf,
     last_session_dir: PathBuf,
     started: Instant,
-    joints: Option<Box<dyn JointSource>>,
+    joints: Option<Box<dyn JointSource + Send>>,
+    /// The joint feed being opened on a thread of its own: connecting to a robot that is off
+    /// takes the connect and handshake timeouts, which the frame loop must not wait out.
+    opening: Option<Receiver<Result<Box<dyn JointSource + Send>, JointError>>>,
     reopen_at: Instant,
     backoff: Duration,
     stops: StopDetector,
@@ -125,6 +128,7 @@ impl RobotCell {
             program,
             started: now,
             joints: None,
+            opening: None,
             reopen_at: now,
             backoff: Duration::from_secs(1),
             stops,
@@ -215,22 +219,8 @@ impl RobotCell {
         monitor_s: f64,
         unix_s: f64,
     ) -> Result<(), ApplianceError> {
-        if self.joints.is_none() {
-            if Instant::now() < self.reopen_at {
-                return Ok(());
-            }
-            let spec = self.setup.joints.source();
-            match open_joints(spec, self.setup.joints.timeout(), MonotonicClock::shared(), "run") {
-                Ok(j) => {
-                    app.note_info(format!("joint feed {}: connected", spec.describe()));
-                    self.joints = Some(j);
-                    self.backoff = Duration::from_secs(1);
-                }
-                Err(e) => {
-                    self.joint_feed_failed(app, e.to_string());
-                    return Ok(());
-                }
-            }
+        if self.joints.is_none() && !self.hear_opening(app) {
+            return Ok(());
         }
         let start = Instant::now();
         loop {
@@ -253,6 +243,46 @@ impl RobotCell {
                 }
             }
         }
+    }
+
+    /// Whether the joint feed is open; starts opening it when that is due, and takes it when
+    /// its thread has opened it.
+    fn hear_opening(&mut self, app: &mut Appliance) -> bool {
+        if let Some(rx) = &self.opening {
+            let opened = match rx.try_recv() {
+                Ok(r) => r.map_err(|e| e.to_string()),
+                Err(TryRecvError::Empty) => return false,
+                Err(TryRecvError::Disconnected) => Err("its opening thread ended".into()),
+            };
+            self.opening = None;
+            match opened {
+                Ok(j) => {
+                    let spec = self.setup.joints.source().describe();
+                    app.note_info(format!("joint feed {spec}: connected"));
+                    self.joints = Some(j);
+                    self.backoff = Duration::from_secs(1);
+                    return true;
+                }
+                Err(e) => {
+                    self.joint_feed_failed(app, e);
+                    return false;
+                }
+            }
+        }
+        if Instant::now() >= self.reopen_at {
+            let (tx, rx) = mpsc::channel();
+            let (spec, timeout) = (self.setup.joints.source().clone(), self.setup.joints.timeout());
+            let spawned = thread::Builder::new()
+                .name("cellwatch-joints".into())
+                .spawn(move || {
+                    let _ = tx.send(open_joints(&spec, timeout, MonotonicClock::shared(), "run"));
+                });
+            match spawned {
+                Ok(_) => self.opening = Some(rx),
+                Err(e) => self.joint_feed_failed(app, format!("cannot start its thread: {e}")),
+            }
+        }
+        false
     }
 
     fn joint_feed_failed(&mut self, app: &mut Appliance, reason: String) {
