@@ -92,6 +92,8 @@ pub struct RobotCell {
     reopen_at: Instant,
     backoff: Duration,
     stops: StopDetector,
+    /// When the last reading came (or the feed was opened).
+    last_reading: Instant,
     /// The latest reading's joints, rad.
     latest_q: Vec<f64>,
     latest_moving: bool,
@@ -132,6 +134,7 @@ impl RobotCell {
             reopen_at: now,
             backoff: Duration::from_secs(1),
             stops,
+            last_reading: now,
             latest_q: Vec::new(),
             latest_moving: false,
             last_moving_report_s: f64::NEG_INFINITY,
@@ -231,8 +234,22 @@ impl RobotCell {
                 return Ok(());
             }
             match joints.next_sample(READ_WAIT) {
-                Ok(NextSample::Sample(s)) => self.on_sample(app, &s, monitor_s, unix_s)?,
-                Ok(NextSample::Timeout) => return Ok(()),
+                Ok(NextSample::Sample(s)) => {
+                    self.last_reading = Instant::now();
+                    self.on_sample(app, &s, monitor_s, unix_s)?
+                }
+                // A feed that stays open but falls silent (a controller that hangs, a network
+                // that drops packets) is opened again.
+                Ok(NextSample::Timeout) => {
+                    let timeout = self.setup.joints.timeout();
+                    if self.last_reading.elapsed() > timeout {
+                        self.joint_feed_failed(
+                            app,
+                            format!("no reading for {} s ([joints] timeout_s)", timeout.as_secs_f64()),
+                        );
+                    }
+                    return Ok(());
+                }
                 Ok(NextSample::Ended) => {
                     self.joint_feed_failed(app, "the feed ended".into());
                     return Ok(());
@@ -260,6 +277,7 @@ impl RobotCell {
                     let spec = self.setup.joints.source().describe();
                     app.note_info(format!("joint feed {spec}: connected"));
                     self.joints = Some(j);
+                    self.last_reading = Instant::now();
                     self.backoff = Duration::from_secs(1);
                     return true;
                 }

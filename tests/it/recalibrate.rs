@@ -464,6 +464,38 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
     assert!(log.contains("robot_moved robot"), "{log}");
 }
 
+#[test]
+fn a_joint_feed_that_falls_silent_is_opened_again() {
+    let truth = ur_cell::truth_cell();
+    let (bench, config, _) =
+        commissioned("recalibrate_silent_feed", ur_cell::calibration_path(2, 3), &truth.world_from_base);
+    let (mut run, _button) = InProcess::start(config);
+    let feed = format!("joint feed rtde:{}: connected", bench.ur.rtde_addr);
+    let connected = |log: &str| log.matches(feed.as_str()).count();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while connected(&run.log()) < 1 {
+        assert!(Instant::now() < deadline, "{}", run.log());
+        thread::sleep(Duration::from_millis(100));
+    }
+    // Silent for longer than [joints] timeout_s = 5, the connection open.
+    bench.ur.set_muted(true);
+    thread::sleep(Duration::from_secs(7));
+    bench.ur.set_muted(false);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while connected(&run.log()) < 2 {
+        assert!(
+            Instant::now() < deadline,
+            "not opened again: {:?}\n{}",
+            bench.ur.status(),
+            run.log()
+        );
+        thread::sleep(Duration::from_millis(100));
+    }
+    let log = run.stop();
+    assert!(log.contains("no reading for 5 s ([joints] timeout_s)"), "{log}");
+    assert!(bench.ur.status().rtde_connections >= 2, "{:?}", bench.ur.status());
+}
+
 // ---------------------------------------------------------------------------------------------
 // Power cuts: the binary, killed
 

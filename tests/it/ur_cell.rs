@@ -134,6 +134,8 @@ struct Inner {
     idle: IdleScript,
     /// `set_idle` was called and the motion has not taken the new script up yet.
     idle_changed: bool,
+    /// The RTDE stream falls silent (the connection stays open): a controller that hangs.
+    muted: bool,
 }
 
 /// A scripted UR controller on two loopback ports (see the module docs).
@@ -183,6 +185,7 @@ impl UrCell {
             pending: None,
             idle: config.idle.clone(),
             idle_changed: false,
+            muted: false,
         }));
         let shutdown = Arc::new(AtomicBool::new(false));
         let listen = || {
@@ -235,6 +238,11 @@ impl UrCell {
 
     /// Replaces the idle script: at once while idle (the robot moves from where it is to the
     /// new script's first stop), after the path while the calibration program plays.
+    /// While `muted`, RTDE sends nothing and reads nothing; the connection stays open.
+    pub fn set_muted(&self, muted: bool) {
+        lock(&self.shared).muted = muted;
+    }
+
     pub fn set_idle(&self, idle: IdleScript) {
         let mut g = lock(&self.shared);
         g.idle = idle;
@@ -477,7 +485,8 @@ fn rtde_thread(
             }
             rtde_wire::package(b'U', &p)
         };
-        if let Some(c) = client.as_mut() {
+        let muted = lock(&shared).muted;
+        if let Some(c) = client.as_mut().filter(|_| !muted) {
             match c.serve(&sample) {
                 Ok(true) => lock(&shared).status.samples_sent += 1,
                 Ok(false) => {}
