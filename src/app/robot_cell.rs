@@ -103,8 +103,12 @@ pub struct RobotCell {
     recording: Option<Recording>,
     recorded_poses: usize,
     program_worker: Option<ProgramWorker>,
-    solve: Option<(Receiver<Result<serde_json::Value, String>>, JoinHandle<()>)>,
+    solve: Option<SolveWorker>,
 }
+
+/// The solve's thread and where its result comes: the calibrate JSON that passed the gate, or
+/// why not.
+type SolveWorker = (Receiver<Result<serde_json::Value, String>>, JoinHandle<()>);
 
 impl RobotCell {
     /// The robot room of `config`; `None` without the robot half (`[joints]`).
