@@ -40,8 +40,8 @@ use crate::protocol::recalibration::{
 use crate::publish::discovery::discovery_messages;
 use crate::publish::requests::{parse_request, CommandAuth, Request};
 use crate::publish::{
-    rfc3339, CalibrationChange, ComponentStatePayload, EventPayload, InfoPayload, ResponsePayload, RobotStatePayload,
-    StatePayload, Topics,
+    rfc3339, CalibrationChange, ComponentStatePayload, EventPayload, InfoPayload, ResponsePayload,
+    RobotStatePayload, StatePayload, Topics,
 };
 use crate::store::calibration::{CalibrationRecord, CalibrationStore};
 use crate::store::outbox::{Outbox, OutboxError, DEFAULT_CAPACITY};

@@ -629,7 +629,11 @@ pub struct Recording {
 impl Recording {
     /// Locks `out`, creates or continues its session (the stops it already holds are skipped)
     /// and starts the machine at `start` on the caller's monotonic clock.
-    pub fn begin(config: MeasureConfig, out: &Path, start: Duration) -> Result<Recording, MeasureError> {
+    pub fn begin(
+        config: MeasureConfig,
+        out: &Path,
+        start: Duration,
+    ) -> Result<Recording, MeasureError> {
         let mut notes = Vec::new();
         let (lock, existing) = lock_and_prepare(&config, out, &mut |n| notes.push(n.to_string()))?;
         let mut recording = Recording::new(config, out, lock, existing, start)?;

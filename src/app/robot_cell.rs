@@ -33,11 +33,13 @@ use crate::app::appliance::{Appliance, ApplianceError};
 use crate::app::measure::{open_joints, Recording};
 use crate::capture::sim::SharedJoints;
 use crate::capture::Frame;
-use crate::config::run::RunConfig;
 use crate::config::robot_cell::RobotSetup;
+use crate::config::run::RunConfig;
 use crate::config::MeasureConfig;
 use crate::geometry::Pose;
-use crate::joints::dashboard::{DashboardClient, DashboardError, DashboardOptions, RunOptions, Wait};
+use crate::joints::dashboard::{
+    DashboardClient, DashboardError, DashboardOptions, RunOptions, Wait,
+};
 use crate::joints::{JointError, JointSample, JointSource, NextSample};
 use crate::protocol::recalibration::{Action, Input};
 use crate::protocol::robot_stops::StopDetector;
@@ -158,9 +160,11 @@ impl RobotCell {
     /// Creates or continues the session.
     fn begin_recording(&self) -> Result<Recording, crate::app::measure::MeasureError> {
         if let Some(parent) = self.session_dir.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| crate::app::measure::MeasureError::OutDir {
-                dir: parent.display().to_string(),
-                message: format!("cannot create it: {e}"),
+            std::fs::create_dir_all(parent).map_err(|e| {
+                crate::app::measure::MeasureError::OutDir {
+                    dir: parent.display().to_string(),
+                    message: format!("cannot create it: {e}"),
+                }
             })?;
         }
         Recording::begin(
@@ -249,7 +253,10 @@ impl RobotCell {
                     if self.last_reading.elapsed() > timeout {
                         self.joint_feed_failed(
                             app,
-                            format!("no reading for {} s ([joints] timeout_s)", timeout.as_secs_f64()),
+                            format!(
+                                "no reading for {} s ([joints] timeout_s)",
+                                timeout.as_secs_f64()
+                            ),
                         );
                     }
                     return Ok(());
@@ -293,7 +300,10 @@ impl RobotCell {
         }
         if Instant::now() >= self.reopen_at {
             let (tx, rx) = mpsc::channel();
-            let (spec, timeout) = (self.setup.joints.source().clone(), self.setup.joints.timeout());
+            let (spec, timeout) = (
+                self.setup.joints.source().clone(),
+                self.setup.joints.timeout(),
+            );
             let spawned = thread::Builder::new()
                 .name("cellwatch-joints".into())
                 .spawn(move || {
@@ -502,11 +512,9 @@ impl RobotCell {
                         ));
                         let _ = std::fs::remove_dir_all(&self.last_session_dir);
                         std::fs::rename(&self.session_dir, &self.last_session_dir)
-                            .map_err(|e| {
-                                crate::app::measure::MeasureError::OutDir {
-                                    dir: self.session_dir.display().to_string(),
-                                    message: format!("cannot put it aside: {e}"),
-                                }
+                            .map_err(|e| crate::app::measure::MeasureError::OutDir {
+                                dir: self.session_dir.display().to_string(),
+                                message: format!("cannot put it aside: {e}"),
                             })
                             .and_then(|_| self.begin_recording())
                     }
@@ -535,15 +543,16 @@ impl RobotCell {
                 let (dir, last) = (self.session_dir.clone(), self.last_session_dir.clone());
                 let gate = self.setup.gate.clone();
                 app.note_info(format!("recalibration: solving {}", dir.display()));
-                let handle = thread::Builder::new()
-                    .name("cellwatch-solve".into())
-                    .spawn(move || {
-                        let result = crate::app::calibrate::calibrate_and_gate(&dir, &gate);
-                        // Solved, passed or not: the next recalibration starts afresh.
-                        let _ = std::fs::remove_dir_all(&last);
-                        let _ = std::fs::rename(&dir, &last);
-                        let _ = tx.send(result);
-                    });
+                let handle =
+                    thread::Builder::new()
+                        .name("cellwatch-solve".into())
+                        .spawn(move || {
+                            let result = crate::app::calibrate::calibrate_and_gate(&dir, &gate);
+                            // Solved, passed or not: the next recalibration starts afresh.
+                            let _ = std::fs::remove_dir_all(&last);
+                            let _ = std::fs::rename(&dir, &last);
+                            let _ = tx.send(result);
+                        });
                 match handle {
                     Ok(h) => self.solve = Some((rx, h)),
                     Err(e) => {

@@ -127,7 +127,11 @@ impl Gate {
         let failed_before: Vec<&str> = s
             .parameters
             .iter()
-            .filter(|p| failures.iter().any(|f| f.contains(&format!("parameter {} ", p.name))))
+            .filter(|p| {
+                failures
+                    .iter()
+                    .any(|f| f.contains(&format!("parameter {} ", p.name)))
+            })
             .map(|p| p.name)
             .collect();
         for (i, j, r) in s.covariance.strong_correlations() {

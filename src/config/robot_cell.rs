@@ -46,7 +46,9 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use super::measure::{protocol, RawProtocol};
-use super::sections::{self, JointSourceSpec, JointsConfig, RawBoardRef, RawJoints, RawRobot, RigSet};
+use super::sections::{
+    self, JointSourceSpec, JointsConfig, RawBoardRef, RawJoints, RawRobot, RigSet,
+};
 use super::{ConfigError, ConfigFile};
 use crate::calibrate::gate::Gate;
 use crate::monitor::robot_watch::RobotWatchOptions;
@@ -114,7 +116,10 @@ pub fn robot_setup(
             (robot.threshold_mm.is_some(), "[robot] threshold_mm"),
             (robot.threshold_deg.is_some(), "[robot] threshold_deg"),
             (robot.motion_timeout_s.is_some(), "[robot] motion_timeout_s"),
-            (robot.recording_timeout_s.is_some(), "[robot] recording_timeout_s"),
+            (
+                robot.recording_timeout_s.is_some(),
+                "[robot] recording_timeout_s",
+            ),
             (robot.path_end_s.is_some(), "[robot] path_end_s"),
             (tool.is_some(), "[tool]"),
             (raw_protocol.is_some(), "[protocol]"),
@@ -170,11 +175,29 @@ pub fn robot_setup(
     };
     let d = RobotWatchOptions::default();
     let watch = RobotWatchOptions {
-        threshold_mm: get(robot.threshold_mm, "[robot] threshold_mm", d.threshold_mm, 1e-3, 1000.0)?,
-        threshold_deg: get(robot.threshold_deg, "[robot] threshold_deg", d.threshold_deg, 1e-3, 90.0)?,
+        threshold_mm: get(
+            robot.threshold_mm,
+            "[robot] threshold_mm",
+            d.threshold_mm,
+            1e-3,
+            1000.0,
+        )?,
+        threshold_deg: get(
+            robot.threshold_deg,
+            "[robot] threshold_deg",
+            d.threshold_deg,
+            1e-3,
+            90.0,
+        )?,
         ..d
     };
-    let motion_timeout_s = get(robot.motion_timeout_s, "[robot] motion_timeout_s", 300.0, 1.0, 86_400.0)?;
+    let motion_timeout_s = get(
+        robot.motion_timeout_s,
+        "[robot] motion_timeout_s",
+        300.0,
+        1.0,
+        86_400.0,
+    )?;
     let recording_timeout_s = get(
         robot.recording_timeout_s,
         "[robot] recording_timeout_s",
@@ -205,9 +228,8 @@ fn gate_limits(cfg: &ConfigFile, raw: Option<&RawGate>) -> Result<Gate, ConfigEr
     };
     let get = |v: &Option<Spanned<f64>>, key: &str, default: f64, min: f64, max: f64| match v {
         None => Ok(default),
-        Some(s) => crate::limits::finite_in(*s.get_ref(), min, max).map_err(|e| {
-            cfg.key_error_at(&format!("[gate] {key}"), s.span().start, e.to_string())
-        }),
+        Some(s) => crate::limits::finite_in(*s.get_ref(), min, max)
+            .map_err(|e| cfg.key_error_at(&format!("[gate] {key}"), s.span().start, e.to_string())),
     };
     Ok(Gate {
         max_reprojection_rms_px: get(
@@ -217,10 +239,34 @@ fn gate_limits(cfg: &ConfigFile, raw: Option<&RawGate>) -> Result<Gate, ConfigEr
             1e-3,
             100.0,
         )?,
-        max_base_std_mm: get(&g.max_base_std_mm, "max_base_std_mm", d.max_base_std_mm, 1e-4, 1000.0)?,
-        max_base_std_deg: get(&g.max_base_std_deg, "max_base_std_deg", d.max_base_std_deg, 1e-5, 90.0)?,
-        max_tool_std_mm: get(&g.max_tool_std_mm, "max_tool_std_mm", d.max_tool_std_mm, 1e-4, 1000.0)?,
-        max_tool_std_deg: get(&g.max_tool_std_deg, "max_tool_std_deg", d.max_tool_std_deg, 1e-5, 90.0)?,
+        max_base_std_mm: get(
+            &g.max_base_std_mm,
+            "max_base_std_mm",
+            d.max_base_std_mm,
+            1e-4,
+            1000.0,
+        )?,
+        max_base_std_deg: get(
+            &g.max_base_std_deg,
+            "max_base_std_deg",
+            d.max_base_std_deg,
+            1e-5,
+            90.0,
+        )?,
+        max_tool_std_mm: get(
+            &g.max_tool_std_mm,
+            "max_tool_std_mm",
+            d.max_tool_std_mm,
+            1e-4,
+            1000.0,
+        )?,
+        max_tool_std_deg: get(
+            &g.max_tool_std_deg,
+            "max_tool_std_deg",
+            d.max_tool_std_deg,
+            1e-5,
+            90.0,
+        )?,
         max_rejected_fraction: get(
             &g.max_rejected_fraction,
             "max_rejected_fraction",
@@ -228,7 +274,13 @@ fn gate_limits(cfg: &ConfigFile, raw: Option<&RawGate>) -> Result<Gate, ConfigEr
             0.0,
             1.0,
         )?,
-        max_correlation: get(&g.max_correlation, "max_correlation", d.max_correlation, 0.5, 1.0)?,
+        max_correlation: get(
+            &g.max_correlation,
+            "max_correlation",
+            d.max_correlation,
+            0.5,
+            1.0,
+        )?,
         max_held_out_rms_mm: get(
             &g.max_held_out_rms_mm,
             "max_held_out_rms_mm",

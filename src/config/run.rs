@@ -385,7 +385,10 @@ impl RunConfig {
             threshold_mm: raw.robot.as_ref().and_then(|r| r.threshold_mm.as_ref()),
             threshold_deg: raw.robot.as_ref().and_then(|r| r.threshold_deg.as_ref()),
             motion_timeout_s: raw.robot.as_ref().and_then(|r| r.motion_timeout_s.as_ref()),
-            recording_timeout_s: raw.robot.as_ref().and_then(|r| r.recording_timeout_s.as_ref()),
+            recording_timeout_s: raw
+                .robot
+                .as_ref()
+                .and_then(|r| r.recording_timeout_s.as_ref()),
             path_end_s: raw.robot.as_ref().and_then(|r| r.path_end_s.as_ref()),
         };
         let robot = robot_setup(
@@ -1202,9 +1205,15 @@ mod robot_half_tests {
         assert_eq!(r.model.name, "ur3");
         assert_eq!(c.rig_list()[r.tool_rig].name, "tool");
         assert_eq!(r.joints.source().describe(), "rtde:127.0.0.1:30004");
-        assert_eq!(r.watch, crate::monitor::robot_watch::RobotWatchOptions::default());
+        assert_eq!(
+            r.watch,
+            crate::monitor::robot_watch::RobotWatchOptions::default()
+        );
         assert_eq!(r.gate, crate::calibrate::gate::Gate::default());
-        assert_eq!(r.stillness, crate::protocol::stillness::StillnessOptions::default());
+        assert_eq!(
+            r.stillness,
+            crate::protocol::stillness::StillnessOptions::default()
+        );
         assert_eq!(
             (r.motion_timeout_s, r.recording_timeout_s, r.path_end_s),
             (300.0, 1800.0, 30.0)
@@ -1213,7 +1222,8 @@ mod robot_half_tests {
         assert_eq!(m.tool().name, "tool");
         assert_eq!(m.max_poses(), None);
         assert!(
-            c.describe().contains("robot: ur3 (6 joints), tool rig tool, joints rtde:127.0.0.1:30004"),
+            c.describe()
+                .contains("robot: ur3 (6 joints), tool rig tool, joints rtde:127.0.0.1:30004"),
             "{}",
             c.describe()
         );
@@ -1226,8 +1236,14 @@ mod robot_half_tests {
         )
         .unwrap();
         let r = c.robot.unwrap();
-        assert_eq!((r.stillness.settle_s, r.stillness.frames_per_pose), (0.2, 3));
-        assert_eq!((r.gate.max_base_std_mm, r.gate.max_held_out_rms_mm), (0.2, 1.0));
+        assert_eq!(
+            (r.stillness.settle_s, r.stillness.frames_per_pose),
+            (0.2, 3)
+        );
+        assert_eq!(
+            (r.gate.max_base_std_mm, r.gate.max_held_out_rms_mm),
+            (0.2, 1.0)
+        );
         assert!(parse("robot_half_none", "").unwrap().robot.is_none());
     }
 
@@ -1309,7 +1325,10 @@ mod robot_half_tests {
             (with("", "[gate]\nmax_rms = 1.0\n"), "unknown field `max_rms`", "max_reprojection_rms_px"),
         ];
         for (e, key, fix) in cases {
-            assert!(e.contains(key) && e.contains(fix), "expected {key} / {fix} in: {e}");
+            assert!(
+                e.contains(key) && e.contains(fix),
+                "expected {key} / {fix} in: {e}"
+            );
             assert!(e.contains("run.toml"), "{e}");
         }
     }

@@ -494,14 +494,20 @@ mod tests {
         // Stops within 30 mm of each other, 400 mm from the base: their rotation would move the
         // base origin by several tenths of a mm per 0.5 mm of noise; the translation alone is
         // solved, with the calibrated rotation.
-        let shifted = Pose::from_parts(Translation3::new(0.0, 2.0, 0.0), UnitQuaternion::identity());
+        let shifted =
+            Pose::from_parts(Translation3::new(0.0, 2.0, 0.0), UnitQuaternion::identity());
         let clustered: Vec<(Vector3<f64>, Vector3<f64>)> = [
             Vector3::new(400.0, 0.0, 100.0),
             Vector3::new(420.0, 15.0, 100.0),
             Vector3::new(405.0, 30.0, 110.0),
         ]
         .iter()
-        .map(|m| (*m, (shifted * nalgebra::Point3::from(*m)).coords + Vector3::new(0.2, 0.0, -0.2)))
+        .map(|m| {
+            (
+                *m,
+                (shifted * nalgebra::Point3::from(*m)).coords + Vector3::new(0.2, 0.0, -0.2),
+            )
+        })
         .collect();
         let fit = fit_base(clustered.iter(), &calibrated, 0.25);
         assert_eq!(fit.rotation, calibrated.rotation);

@@ -655,7 +655,10 @@ mod tests {
         m.on(41.0, Input::PoseStored { poses: 1 });
         m.on(50.0, Input::RobotMoving);
         assert!(m.on(79.0, Input::Tick).is_empty());
-        assert_eq!(m.on(80.0, Input::Tick), [Action::EndRecording, Action::Solve]);
+        assert_eq!(
+            m.on(80.0, Input::Tick),
+            [Action::EndRecording, Action::Solve]
+        );
         // With a program the program's end ends the path, however long the robot stands.
         let mut m = machine(true, Some("p.urp"));
         m.on(0.0, Input::Start(Trigger::Button));

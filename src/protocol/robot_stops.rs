@@ -104,10 +104,7 @@ impl StopDetector {
                 let n = rotations.len() as f64;
                 Some(StillStop {
                     q_rad,
-                    world_from_tool: Pose::from_parts(
-                        (sum / n).into(),
-                        mean_rotation(&rotations),
-                    ),
+                    world_from_tool: Pose::from_parts((sum / n).into(), mean_rotation(&rotations)),
                 })
             }
         }
@@ -118,14 +115,16 @@ impl StopDetector {
 /// on the first one's hemisphere.
 fn mean_rotation(rotations: &[UnitQuaternion<f64>]) -> UnitQuaternion<f64> {
     let first = rotations[0].into_inner();
-    let sum = rotations.iter().fold(nalgebra::Quaternion::new(0.0, 0.0, 0.0, 0.0), |acc, r| {
-        let q = r.into_inner();
-        if q.dot(&first) < 0.0 {
-            acc - q
-        } else {
-            acc + q
-        }
-    });
+    let sum = rotations
+        .iter()
+        .fold(nalgebra::Quaternion::new(0.0, 0.0, 0.0, 0.0), |acc, r| {
+            let q = r.into_inner();
+            if q.dot(&first) < 0.0 {
+                acc - q
+            } else {
+                acc + q
+            }
+        });
     UnitQuaternion::from_quaternion(sum)
 }
 
@@ -150,7 +149,10 @@ mod tests {
     }
 
     fn at(x_mm: f64) -> Pose {
-        Pose::from_parts(Vector3::new(x_mm, 20.0, 1000.0).into(), UnitQuaternion::identity())
+        Pose::from_parts(
+            Vector3::new(x_mm, 20.0, 1000.0).into(),
+            UnitQuaternion::identity(),
+        )
     }
 
     #[test]

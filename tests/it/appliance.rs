@@ -760,18 +760,25 @@ fn a_robot_recalibration_installs_only_a_passed_result_and_says_what_changed() {
     app.install_calibration(old.clone()).unwrap();
 
     // A failing gate: the old calibration stays in force and the reason is the event's.
-    app.start_recalibration(Trigger::Button, 3.0, 1_765_630_003.0).unwrap();
+    app.start_recalibration(Trigger::Button, 3.0, 1_765_630_003.0)
+        .unwrap();
     assert_eq!(app.state().0, "calibrating");
     assert_eq!(
         app.take_robot_actions(),
         [Action::StartProgram("cellwatch_path.urp".into())]
     );
     let t = 1_765_630_004.0;
-    app.recalibration_input(Input::ProgramStarted, 4.0, t).unwrap();
+    app.recalibration_input(Input::ProgramStarted, 4.0, t)
+        .unwrap();
     assert_eq!(app.take_robot_actions(), [Action::BeginRecording]);
-    app.recalibration_input(Input::PoseStored { poses: 3 }, 5.0, t).unwrap();
-    app.recalibration_input(Input::ProgramStopped, 6.0, t).unwrap();
-    assert_eq!(app.take_robot_actions(), [Action::EndRecording, Action::Solve]);
+    app.recalibration_input(Input::PoseStored { poses: 3 }, 5.0, t)
+        .unwrap();
+    app.recalibration_input(Input::ProgramStopped, 6.0, t)
+        .unwrap();
+    assert_eq!(
+        app.take_robot_actions(),
+        [Action::EndRecording, Action::Solve]
+    );
     app.recalibration_solved(
         Err("base parameter z0 is not determined by the data".into()),
         7.0,
@@ -784,30 +791,50 @@ fn a_robot_recalibration_installs_only_a_passed_result_and_says_what_changed() {
     // A passing one: installed, and the event says how far base and tool moved.
     app.start_recalibration(Trigger::Button, 8.0, t).unwrap();
     app.take_robot_actions();
-    app.recalibration_input(Input::ProgramStarted, 9.0, t).unwrap();
-    app.recalibration_input(Input::PoseStored { poses: 12 }, 10.0, t).unwrap();
-    app.recalibration_input(Input::ProgramStopped, 11.0, t).unwrap();
+    app.recalibration_input(Input::ProgramStarted, 9.0, t)
+        .unwrap();
+    app.recalibration_input(Input::PoseStored { poses: 12 }, 10.0, t)
+        .unwrap();
+    app.recalibration_input(Input::ProgramStopped, 11.0, t)
+        .unwrap();
     app.take_robot_actions();
     let new = calibration(433.3, "field recalibration", None);
     app.recalibration_solved(Ok(new.clone()), 12.0, t).unwrap();
     assert_eq!(app.calibration().unwrap().id, new.id);
-    assert_eq!(app.calibrations().load().unwrap().current.unwrap().1.id, new.id);
+    assert_eq!(
+        app.calibrations().load().unwrap().current.unwrap().1.id,
+        new.id
+    );
 
     let deadline = Instant::now() + Duration::from_secs(10);
     let (failed, done) = loop {
-        app.service_link(Duration::from_millis(50), 12.0, t).unwrap();
-        let (f, d) = (events_of(&sub, "recalibration_failed"), events_of(&sub, "recalibrated"));
+        app.service_link(Duration::from_millis(50), 12.0, t)
+            .unwrap();
+        let (f, d) = (
+            events_of(&sub, "recalibration_failed"),
+            events_of(&sub, "recalibrated"),
+        );
         if !f.is_empty() && !d.is_empty() {
             break (f, d);
         }
         assert!(Instant::now() < deadline, "no recalibration events");
     };
     assert_eq!(failed.len(), 1);
-    assert!(failed[0]["reason"].as_str().unwrap().contains("z0 is not determined"), "{}", failed[0]);
+    assert!(
+        failed[0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("z0 is not determined"),
+        "{}",
+        failed[0]
+    );
     assert_eq!(done.len(), 1);
     let c = &done[0]["calibration"];
     assert_eq!(c["id"], new.id.as_str());
     assert_eq!(c["previous_id"], old.id.as_str());
-    assert!((c["base_change_mm"].as_f64().unwrap() - 2.0).abs() < 1e-9, "{c}");
+    assert!(
+        (c["base_change_mm"].as_f64().unwrap() - 2.0).abs() < 1e-9,
+        "{c}"
+    );
     assert_eq!(c["tool_change_mm"].as_f64().unwrap(), 0.0);
 }

@@ -84,7 +84,9 @@ fn a_payload_of_100_kb_is_sent_without_losing_the_connection() {
     let broker = Broker::start("mqtt_link_large");
     let sub = Subscriber::start(broker.port, "cellwatch/test/#");
     let link = MqttLink::start(options(&broker.url(), "cw-link-large")).unwrap();
-    let (ev, seen) = wait(&link, Duration::from_secs(10), |e| *e == LinkEvent::Connected);
+    let (ev, seen) = wait(&link, Duration::from_secs(10), |e| {
+        *e == LinkEvent::Connected
+    });
     assert!(ev.is_some(), "never connected: {seen:?}");
     let payload = format!("{{\"pad\":\"{}\"}}", "x".repeat(100_000));
     link.publish("cellwatch/test/calibration", payload.as_bytes(), true, true)
@@ -94,11 +96,16 @@ fn a_payload_of_100_kb_is_sent_without_losing_the_connection() {
     });
     assert!(acked.is_some(), "not acknowledged: {seen:?}");
     assert!(
-        !seen.iter().any(|e| matches!(e, LinkEvent::Disconnected { .. })),
+        !seen
+            .iter()
+            .any(|e| matches!(e, LinkEvent::Disconnected { .. })),
         "{seen:?}"
     );
     let r = sub
-        .wait_for(|r| r.topic == "cellwatch/test/calibration", Duration::from_secs(5))
+        .wait_for(
+            |r| r.topic == "cellwatch/test/calibration",
+            Duration::from_secs(5),
+        )
         .expect("the subscriber got it");
     assert_eq!(r.payload.len(), payload.len());
     link.stop(Duration::from_secs(2));

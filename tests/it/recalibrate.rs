@@ -39,7 +39,13 @@ struct Bench {
 impl Bench {
     /// `scenario_extra`: tables after the scenario's (`[[move]]`); `config_extra`: keys of
     /// `[robot]` (after `model`), then whole tables.
-    fn new(name: &str, ur: UrCellConfig, scenario_extra: &str, robot_keys: &str, tables: &str) -> Bench {
+    fn new(
+        name: &str,
+        ur: UrCellConfig,
+        scenario_extra: &str,
+        robot_keys: &str,
+        tables: &str,
+    ) -> Bench {
         let broker = Broker::start(&format!("{name}_broker"));
         let dir = scratch_dir(name);
         let ur = UrCell::start(ur);
@@ -53,7 +59,10 @@ impl Bench {
         )
         .unwrap();
         let dashboard_port = match robot_keys.contains("program") {
-            true => format!("dashboard_port = {}", ur.dashboard_addr.rsplit(':').next().unwrap()),
+            true => format!(
+                "dashboard_port = {}",
+                ur.dashboard_addr.rsplit(':').next().unwrap()
+            ),
             false => String::new(),
         };
         std::fs::write(
@@ -110,7 +119,12 @@ impl Bench {
     }
 
     /// Waits for the first event of `kind`; the log so far in the message when it does not come.
-    fn wait_event(&self, kind: &str, timeout: Duration, log: &dyn Fn() -> String) -> serde_json::Value {
+    fn wait_event(
+        &self,
+        kind: &str,
+        timeout: Duration,
+        log: &dyn Fn() -> String,
+    ) -> serde_json::Value {
         let deadline = Instant::now() + timeout;
         loop {
             if let Some(e) = self.events(kind).into_iter().next() {
@@ -119,7 +133,12 @@ impl Bench {
             assert!(
                 Instant::now() < deadline,
                 "no {kind} event within {timeout:?}; events: {:?}\nlog:\n{}",
-                self.sub.messages().iter().filter(|r| r.topic.ends_with("/events")).map(|r| r.payload.clone()).collect::<Vec<_>>(),
+                self.sub
+                    .messages()
+                    .iter()
+                    .filter(|r| r.topic.ends_with("/events"))
+                    .map(|r| r.payload.clone())
+                    .collect::<Vec<_>>(),
                 log()
             );
             thread::sleep(Duration::from_millis(100));
@@ -136,7 +155,12 @@ impl Bench {
     }
 
     /// A calibration file holding `world_from_base` and `flange_from_tool`.
-    fn write_calibration(&self, name: &str, world_from_base: &Pose, flange_from_tool: &Pose) -> PathBuf {
+    fn write_calibration(
+        &self,
+        name: &str,
+        world_from_base: &Pose,
+        flange_from_tool: &Pose,
+    ) -> PathBuf {
         let json = |p: &Pose| {
             let r = p.rotation.to_rotation_matrix();
             let m = r.matrix();
@@ -238,7 +262,11 @@ fn press(button: &FakeButtonHandle, hold: Duration) {
 
 fn translation_mm(v: &serde_json::Value) -> [f64; 3] {
     let a = v["translation_mm"].as_array().unwrap();
-    [a[0].as_f64().unwrap(), a[1].as_f64().unwrap(), a[2].as_f64().unwrap()]
+    [
+        a[0].as_f64().unwrap(),
+        a[1].as_f64().unwrap(),
+        a[2].as_f64().unwrap(),
+    ]
 }
 
 fn rotation(v: &serde_json::Value) -> nalgebra::Rotation3<f64> {
@@ -271,7 +299,11 @@ fn calibration_controller(path: Vec<Vec<f64>>) -> UrCellConfig {
 /// A cell whose robot runs `path` when the calibration program plays, commissioned with
 /// `world_from_base` (and the true tool) in `[robot] calibration`: the bench, its config and
 /// its calibration store.
-fn commissioned(name: &str, path: Vec<Vec<f64>>, world_from_base: &Pose) -> (Bench, RunConfig, CalibrationStore) {
+fn commissioned(
+    name: &str,
+    path: Vec<Vec<f64>>,
+    world_from_base: &Pose,
+) -> (Bench, RunConfig, CalibrationStore) {
     let bench = Bench::new(
         name,
         calibration_controller(path),
@@ -279,7 +311,11 @@ fn commissioned(name: &str, path: Vec<Vec<f64>>, world_from_base: &Pose) -> (Ben
         &format!("program = \"{PROGRAM}\"\ncalibration = \"commissioning.json\""),
         "",
     );
-    bench.write_calibration("commissioning.json", world_from_base, &ur_cell::truth_cell().flange_from_tool);
+    bench.write_calibration(
+        "commissioning.json",
+        world_from_base,
+        &ur_cell::truth_cell().flange_from_tool,
+    );
     let config = bench.config();
     let store = CalibrationStore::open(&config.state_dir);
     (bench, config, store)
@@ -295,14 +331,20 @@ fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
         commissioned("recalibrate_e2e", ur_cell::calibration_path(16, 3), &off);
     let (mut run, button) = InProcess::start(config.clone());
     // The layout is established before the press.
-    bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| {
+        run.log()
+    });
     let old = store.load().unwrap().current.unwrap().1;
     press(&button, Duration::from_millis(3300));
     let done = bench.wait_event("recalibrated", Duration::from_secs(240), &|| run.log());
     let log = run.stop();
     assert!(!log.contains("connection lost"), "{log}");
     assert!(bench.events("recalibration_failed").is_empty(), "{log}");
-    assert_eq!(done["components"], serde_json::json!([ur_cell::COMPONENT]), "{done}");
+    assert_eq!(
+        done["components"],
+        serde_json::json!([ur_cell::COMPONENT]),
+        "{done}"
+    );
     assert_eq!(bench.events("recalibrated").len(), 1, "{log}");
     let status = bench.ur.status();
     assert_eq!(status.plays, 1, "{status:?}");
@@ -318,9 +360,10 @@ fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
     let retained = bench.retained("calibration").expect("…/calibration");
     assert_eq!(retained["id"], new.id.as_str());
     let base_mm = distance(translation_mm(&retained["base"]), &truth.world_from_base);
-    let base_deg = (rotation(&retained["base"]).transpose() * truth.world_from_base.rotation.to_rotation_matrix())
-        .angle()
-        .to_degrees();
+    let base_deg = (rotation(&retained["base"]).transpose()
+        * truth.world_from_base.rotation.to_rotation_matrix())
+    .angle()
+    .to_degrees();
     let tool_mm = distance(translation_mm(&retained["tool"]), &truth.flange_from_tool);
     println!(
         "field recalibration against the truth: base {base_mm:.3} mm, {base_deg:.4} deg; tool \
@@ -329,10 +372,16 @@ fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
         c["base_change_mm"], c["held_out_rms_mm"]
     );
     assert!(base_mm <= 0.3, "base {base_mm:.3} mm from the truth\n{log}");
-    assert!(base_deg <= 0.04, "base {base_deg:.4} deg from the truth\n{log}");
+    assert!(
+        base_deg <= 0.04,
+        "base {base_deg:.4} deg from the truth\n{log}"
+    );
     assert!(tool_mm <= 0.1, "tool {tool_mm:.3} mm from the truth\n{log}");
     // The commissioning calibration was 3 mm off: that is the change.
-    assert!((c["base_change_mm"].as_f64().unwrap() - 3.0).abs() < 0.3, "{done}");
+    assert!(
+        (c["base_change_mm"].as_f64().unwrap() - 3.0).abs() < 0.3,
+        "{done}"
+    );
     // The session is kept for the user, and the next recalibration starts afresh.
     let last = config.state_dir.join("recalibration/last-session");
     assert!(last.join("session.toml").is_file(), "{log}");
@@ -353,21 +402,30 @@ fn a_path_that_cannot_determine_the_base_fails_the_gate_and_keeps_the_old_calibr
         .collect();
     let (bench, config, store) = commissioned("recalibrate_gate", path, &truth.world_from_base);
     let (mut run, button) = InProcess::start(config.clone());
-    bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| {
+        run.log()
+    });
     let old = store.load().unwrap().current.unwrap().1;
     press(&button, Duration::from_millis(3300));
-    let failed = bench.wait_event("recalibration_failed", Duration::from_secs(180), &|| run.log());
+    let failed = bench.wait_event("recalibration_failed", Duration::from_secs(180), &|| {
+        run.log()
+    });
     let log = run.stop();
     let reason = failed["reason"].as_str().unwrap();
     println!("recalibration_failed: {reason}");
     assert!(reason.contains("not determined"), "{reason}\n{log}");
     assert!(
-        ["x0", "y0", "z0"].iter().any(|p| reason.contains(&format!("parameter {p} "))),
+        ["x0", "y0", "z0"]
+            .iter()
+            .any(|p| reason.contains(&format!("parameter {p} "))),
         "{reason}"
     );
     assert!(bench.events("recalibrated").is_empty());
     assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id);
-    assert_eq!(bench.retained("calibration").unwrap()["id"], old.id.as_str());
+    assert_eq!(
+        bench.retained("calibration").unwrap()["id"],
+        old.id.as_str()
+    );
 }
 
 #[test]
@@ -380,22 +438,39 @@ fn a_second_long_press_cancels_stops_the_program_and_keeps_the_old_calibration()
     );
     let session = config.state_dir.join("recalibration/session");
     let (mut run, button) = InProcess::start(config.clone());
-    bench.wait_event("reference_established", Duration::from_secs(60), &|| run.log());
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| {
+        run.log()
+    });
     let old = store.load().unwrap().current.unwrap().1;
     press(&button, Duration::from_millis(3300));
     let deadline = Instant::now() + Duration::from_secs(60);
     while pose_rows(&session) < 6 {
-        assert!(Instant::now() < deadline, "no 2 poses recorded\n{}", run.log());
+        assert!(
+            Instant::now() < deadline,
+            "no 2 poses recorded\n{}",
+            run.log()
+        );
         thread::sleep(Duration::from_millis(50));
     }
     press(&button, Duration::from_millis(3300));
-    let failed = bench.wait_event("recalibration_failed", Duration::from_secs(30), &|| run.log());
+    let failed = bench.wait_event("recalibration_failed", Duration::from_secs(30), &|| {
+        run.log()
+    });
     // The program is stopped through the Dashboard Server.
-    let stopped = bench.ur.wait_until(Duration::from_secs(10), |s| s.stopped_by_client >= 1);
+    let stopped = bench
+        .ur
+        .wait_until(Duration::from_secs(10), |s| s.stopped_by_client >= 1);
     let log = run.stop();
-    assert!(stopped.is_some(), "the program was not stopped: {:?}\n{log}", bench.ur.status());
+    assert!(
+        stopped.is_some(),
+        "the program was not stopped: {:?}\n{log}",
+        bench.ur.status()
+    );
     let reason = failed["reason"].as_str().unwrap();
-    assert!(reason.contains("cancelled by the button while recording"), "{reason}");
+    assert!(
+        reason.contains("cancelled by the button while recording"),
+        "{reason}"
+    );
     assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id);
     // The partial session stays for the next recalibration to continue.
     assert!(pose_rows(&session) >= 6);
@@ -425,7 +500,11 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
         "calibration = \"commissioning.json\"\nthreshold_mm = 1.0",
         "",
     );
-    bench.write_calibration("commissioning.json", &truth.world_from_base, &truth.flange_from_tool);
+    bench.write_calibration(
+        "commissioning.json",
+        &truth.world_from_base,
+        &truth.flange_from_tool,
+    );
     let (mut run, _button) = InProcess::start(bench.config());
     let moved = bench.wait_event("robot_moved", Duration::from_secs(240), &|| run.log());
     let state_before = bench
@@ -467,8 +546,11 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
 #[test]
 fn a_joint_feed_that_falls_silent_is_opened_again() {
     let truth = ur_cell::truth_cell();
-    let (bench, config, _) =
-        commissioned("recalibrate_silent_feed", ur_cell::calibration_path(2, 3), &truth.world_from_base);
+    let (bench, config, _) = commissioned(
+        "recalibrate_silent_feed",
+        ur_cell::calibration_path(2, 3),
+        &truth.world_from_base,
+    );
     let (mut run, _button) = InProcess::start(config);
     let feed = format!("joint feed rtde:{}: connected", bench.ur.rtde_addr);
     let connected = |log: &str| log.matches(feed.as_str()).count();
@@ -492,8 +574,15 @@ fn a_joint_feed_that_falls_silent_is_opened_again() {
         thread::sleep(Duration::from_millis(100));
     }
     let log = run.stop();
-    assert!(log.contains("no reading for 5 s ([joints] timeout_s)"), "{log}");
-    assert!(bench.ur.status().rtde_connections >= 2, "{:?}", bench.ur.status());
+    assert!(
+        log.contains("no reading for 5 s ([joints] timeout_s)"),
+        "{log}"
+    );
+    assert!(
+        bench.ur.status().rtde_connections >= 2,
+        "{:?}",
+        bench.ur.status()
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -527,7 +616,15 @@ fn pose_rows(session: &Path) -> usize {
 
 fn request_recalibrate(bench: &Bench, id: &str) {
     let status = Command::new("mosquitto_pub")
-        .args(["-h", "127.0.0.1", "-p", &bench.broker.port.to_string(), "-q", "1", "-t"])
+        .args([
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &bench.broker.port.to_string(),
+            "-q",
+            "1",
+            "-t",
+        ])
         .arg(format!("cellwatch/{DEVICE}/request/recalibrate"))
         .arg("-m")
         .arg(format!("{{\"request_id\":\"{id}\"}}"))
@@ -540,24 +637,38 @@ fn request_recalibrate(bench: &Bench, id: &str) {
 fn a_power_cut_while_recording_keeps_the_old_calibration_and_the_session_resumes() {
     let truth = ur_cell::truth_cell();
     let off = Pose::translation(0.0, 2.0, 0.0) * truth.world_from_base;
-    let (bench, config, store) =
-        commissioned("recalibrate_power_cut", ur_cell::calibration_path(12, 7), &off);
+    let (bench, config, store) = commissioned(
+        "recalibrate_power_cut",
+        ur_cell::calibration_path(12, 7),
+        &off,
+    );
     let session = config.state_dir.join("recalibration/session");
 
     let (mut child, log) = spawn_run(&bench, "first");
-    bench.wait_event("reference_established", Duration::from_secs(60), &|| read(&log));
+    bench.wait_event("reference_established", Duration::from_secs(60), &|| {
+        read(&log)
+    });
     let old = store.load().unwrap().current.unwrap().1;
     request_recalibrate(&bench, "r1");
     // Killed once the session holds 4 poses (12 rows), mid-path.
     let deadline = Instant::now() + Duration::from_secs(120);
     while pose_rows(&session) < 12 {
-        assert!(Instant::now() < deadline, "no 4 poses recorded\n{}", read(&log));
+        assert!(
+            Instant::now() < deadline,
+            "no 4 poses recorded\n{}",
+            read(&log)
+        );
         thread::sleep(Duration::from_millis(50));
     }
     child.kill().unwrap();
     let _ = child.wait();
     let rows_at_kill = pose_rows(&session);
-    assert_eq!(store.load().unwrap().current.unwrap().1.id, old.id, "{}", read(&log));
+    assert_eq!(
+        store.load().unwrap().current.unwrap().1.id,
+        old.id,
+        "{}",
+        read(&log)
+    );
     assert!(bench.events("recalibrated").is_empty());
 
     // Restarted: the old calibration is in force; a new recalibration continues the session.

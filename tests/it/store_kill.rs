@@ -305,14 +305,25 @@ fn sigkills_during_calibration_installs_leave_the_old_or_the_new_calibration_in_
         let (reported, _) = write_and_kill_with(CALIBRATION_WRITER, &exe, &dir, delay);
         let reported = reported.max(in_force);
         let loaded = store.load().unwrap();
-        assert!(loaded.skipped.is_empty(), "kill {kill}: {:?}", loaded.skipped);
+        assert!(
+            loaded.skipped.is_empty(),
+            "kill {kill}: {:?}",
+            loaded.skipped
+        );
         let Some((_, record)) = loaded.current else {
-            assert_eq!(reported, 0, "kill {kill}: no calibration in force after {reported}");
+            assert_eq!(
+                reported, 0,
+                "kill {kill}: no calibration in force after {reported}"
+            );
             old += 1;
             continue;
         };
         let n = calibration_number(&record);
-        assert_eq!(record, calibration_record(n), "kill {kill}: calibration {n} is not whole");
+        assert_eq!(
+            record,
+            calibration_record(n),
+            "kill {kill}: calibration {n} is not whole"
+        );
         assert!(
             n == reported || n == reported + 1,
             "kill {kill}: calibration {n} in force, the writer had installed {reported}"
