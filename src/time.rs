@@ -4,7 +4,7 @@
 //! however fast it is processed) and on a fake clock in tests (a 5 s silence passes in
 //! microseconds, with no sleeps).
 //!
-//! Owns: the [`Clock`] trait and its three clocks. A reading is a [`Duration`] since the clock's
+//! Owns: the [`Clock`] trait and its three clocks, and [`Backoff`] (retry delays). A reading is a [`Duration`] since the clock's
 //! own origin; clocks are monotonic (a reading is never smaller than an earlier one) and only
 //! comparable with readings of the same clock. The pure core never holds a clock: it takes
 //! `now` values (`protocol::measurement`). Must not touch: wall-clock dates (RFC 3339 stamps for
@@ -127,9 +127,54 @@ impl Clock for FakeClock {
     }
 }
 
+/// Retry delays that double after each failure up to a ceiling and start over after a
+/// success: the camera's reopening, the joint feed's, the MQTT link's reconnects.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Backoff {
+    first: Duration,
+    max: Duration,
+    next: Duration,
+}
+
+impl Backoff {
+    pub fn new(first: Duration, max: Duration) -> Self {
+        Backoff {
+            first,
+            max,
+            next: first,
+        }
+    }
+
+    /// The delay before the coming retry (what a message says), without using it up.
+    pub fn peek(&self) -> Duration {
+        self.next
+    }
+
+    /// A failure: the delay to wait now; the one after is twice as long (up to the ceiling).
+    pub fn failed(&mut self) -> Duration {
+        let wait = self.next;
+        self.next = (self.next * 2).min(self.max);
+        wait
+    }
+
+    /// A success: the next failure waits the first delay again.
+    pub fn succeeded(&mut self) {
+        self.next = self.first;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_backoff_doubles_to_its_ceiling_and_starts_over_after_a_success() {
+        let mut b = Backoff::new(Duration::from_secs(1), Duration::from_secs(30));
+        let waits: Vec<u64> = (0..7).map(|_| b.failed().as_secs()).collect();
+        assert_eq!(waits, [1, 2, 4, 8, 16, 30, 30]);
+        b.succeeded();
+        assert_eq!(b.peek(), Duration::from_secs(1));
+    }
 
     #[test]
     fn a_recording_clock_reads_frame_index_over_fps() {

@@ -182,8 +182,6 @@ pub struct Appliance {
     robot_actions: Vec<RecalibrationAction>,
     /// The solved calibration that passed the gate, until the machine says to install it.
     pending_install: Option<CalibrationRecord>,
-    /// What the last install changed, or why it failed, for the report that follows it.
-    install_outcome: Option<Result<CalibrationChange, String>>,
     /// The components the running recalibration rebaselined (its report names them; with a
     /// robot the report comes minutes after the rebaseline).
     rebaselined: Vec<String>,
@@ -322,7 +320,6 @@ impl Appliance {
             last_recalibration: None,
             robot_actions: Vec::new(),
             pending_install: None,
-            install_outcome: None,
             rebaselined: Vec::new(),
             acknowledged: Vec::new(),
             notes,
@@ -485,45 +482,23 @@ impl Appliance {
         self.publish_json(&topic, &payload, true);
     }
 
-    /// Starts a field recalibration (the button's long press, `request/recalibrate`).
-    pub fn start_recalibration(
-        &mut self,
-        trigger: Trigger,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
-        self.step_recalibration(
-            RecalibrationInput::Start(trigger),
-            "recalibrate",
-            monitor_s,
-            unix_s,
-        )
-    }
-
-    /// Cancels the recalibration in progress (a second long press, `request/cancel`).
-    pub fn cancel_recalibration(
-        &mut self,
-        trigger: Trigger,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
-        self.step_recalibration(
-            RecalibrationInput::Cancel(trigger),
-            "cancel",
-            monitor_s,
-            unix_s,
-        )
-    }
-
-    /// What the robot room saw (the program started or stopped, the robot moved, a pose was
-    /// stored, the recording ended or failed).
+    /// One input to field recalibration and its actions carried out: `Start` (the button's
+    /// long press, `request/recalibrate`), `Cancel` (a second long press, `request/cancel`),
+    /// `Tick` (time passes: its timeouts), and what the robot room saw (the program started or
+    /// stopped, the robot moved, a pose was stored, the recording ended or failed). A response
+    /// goes to the request topic of the input (`cancel` or `recalibrate`).
     pub fn recalibration_input(
         &mut self,
         input: RecalibrationInput,
         monitor_s: f64,
         unix_s: f64,
     ) -> Result<(), ApplianceError> {
-        self.step_recalibration(input, "recalibrate", monitor_s, unix_s)
+        let command = match input {
+            RecalibrationInput::Cancel(_) => "cancel",
+            _ => "recalibrate",
+        };
+        let actions = self.recalibration.on(monitor_s, input);
+        self.carry_out(actions, command, monitor_s, unix_s)
     }
 
     /// The solve and gate of the recorded session: a calibration that passed (put in force
@@ -547,12 +522,7 @@ impl Appliance {
             }
             Err(reason) => SolveOutcome::Failed(reason),
         };
-        self.step_recalibration(
-            RecalibrationInput::Solved(outcome),
-            "recalibrate",
-            monitor_s,
-            unix_s,
-        )
+        self.recalibration_input(RecalibrationInput::Solved(outcome), monitor_s, unix_s)
     }
 
     /// The recalibration's robot actions since the last call, for the robot room.
@@ -563,28 +533,6 @@ impl Appliance {
     /// Where the recalibration stands.
     pub fn recalibration_phase(&self) -> &crate::protocol::recalibration::Phase {
         self.recalibration.phase()
-    }
-
-    /// Lets time pass for the recalibration (its timeouts).
-    pub fn recalibration_tick(
-        &mut self,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
-        self.step_recalibration(RecalibrationInput::Tick, "recalibrate", monitor_s, unix_s)
-    }
-
-    /// One input to the recalibration machine and its actions carried out; `command` is the
-    /// request topic a response goes to.
-    fn step_recalibration(
-        &mut self,
-        input: RecalibrationInput,
-        command: &str,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
-        let actions = self.recalibration.on(monitor_s, input);
-        self.carry_out(actions, command, monitor_s, unix_s)
     }
 
     /// A line for the log.
@@ -681,6 +629,8 @@ impl Appliance {
         monitor_s: f64,
         unix_s: f64,
     ) -> Result<(), ApplianceError> {
+        // What the install of this batch changed (or why it failed), for the report after it.
+        let mut installed: Option<Result<CalibrationChange, String>> = None;
         for action in actions {
             match action {
                 RecalibrationAction::Respond {
@@ -728,10 +678,10 @@ impl Appliance {
                             }
                         }
                     };
-                    self.install_outcome = Some(outcome);
+                    installed = Some(outcome);
                 }
                 RecalibrationAction::Report(outcome) => {
-                    let installed = self.install_outcome.take();
+                    let installed = installed.take();
                     let (succeeded, kind, reason, change) = match (outcome, installed) {
                         (RecalibrationOutcome::Recalibrated { .. }, Some(Err(reason))) => {
                             (false, "recalibration_failed", Some(reason), None)
@@ -1283,11 +1233,19 @@ impl Appliance {
             }
             Request::Recalibrate => {
                 let trigger = Trigger::Request { request_id: id };
-                return self.start_recalibration(trigger, monitor_s, unix_s);
+                return self.recalibration_input(
+                    RecalibrationInput::Start(trigger),
+                    monitor_s,
+                    unix_s,
+                );
             }
             Request::Cancel => {
                 let trigger = Trigger::Request { request_id: id };
-                return self.cancel_recalibration(trigger, monitor_s, unix_s);
+                return self.recalibration_input(
+                    RecalibrationInput::Cancel(trigger),
+                    monitor_s,
+                    unix_s,
+                );
             }
         }
         self.respond(&command, &ResponsePayload::ok(id, result));

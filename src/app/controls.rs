@@ -13,7 +13,7 @@
 
 use crate::app::appliance::{Appliance, ApplianceError};
 use crate::hw::{Blinker, Button, Indication, Led, Press, PressClassifier};
-use crate::protocol::recalibration::Trigger;
+use crate::protocol::recalibration::{Input, Trigger};
 
 /// The button with its classifier, the LED with its blinker.
 pub struct Controls {
@@ -59,12 +59,16 @@ impl Controls {
                     self.button_failed = false;
                     match classifier.step(now_ms, pressed) {
                         Some(Press::Short) => app.acknowledge(unix_s)?,
-                        Some(Press::Long) if app.is_recalibrating() => {
-                            app.cancel_recalibration(Trigger::Button, monitor_s, unix_s)?
-                        }
-                        Some(Press::Long) => {
-                            app.start_recalibration(Trigger::Button, monitor_s, unix_s)?
-                        }
+                        Some(Press::Long) if app.is_recalibrating() => app.recalibration_input(
+                            Input::Cancel(Trigger::Button),
+                            monitor_s,
+                            unix_s,
+                        )?,
+                        Some(Press::Long) => app.recalibration_input(
+                            Input::Start(Trigger::Button),
+                            monitor_s,
+                            unix_s,
+                        )?,
                         None => {}
                     }
                 }
@@ -76,7 +80,7 @@ impl Controls {
                 }
             }
         }
-        app.recalibration_tick(monitor_s, unix_s)?;
+        app.recalibration_input(Input::Tick, monitor_s, unix_s)?;
         if let Some((led, blinker)) = self.led.as_mut() {
             blinker.show(app.indication(monitor_s), now_ms);
             match blinker.tick(led.as_mut(), now_ms) {

@@ -669,10 +669,6 @@ impl Recording {
         })
     }
 
-    pub fn dir(&self) -> &Path {
-        &self.out
-    }
-
     /// Why the recording ended, once it has.
     pub fn ended(&self) -> Option<&EndReason> {
         self.machine.ended()
@@ -685,11 +681,6 @@ impl Recording {
 
     pub fn poses_in_session(&self) -> usize {
         self.machine.poses_in_session()
-    }
-
-    /// Poses stored by this recording.
-    pub fn new_poses(&self) -> usize {
-        self.machine.counts().new_poses
     }
 
     /// The latest joint reading, rad.

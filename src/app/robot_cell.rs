@@ -22,7 +22,7 @@
 //!
 //! Must not touch: the recalibration's decisions, MQTT, the frame pipeline.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, TryRecvError};
 use std::sync::Arc;
@@ -45,7 +45,7 @@ use crate::protocol::recalibration::{Action, Input};
 use crate::protocol::robot_stops::StopDetector;
 use crate::robot::RobotModel;
 use crate::store::calibration::CalibrationRecord;
-use crate::time::MonotonicClock;
+use crate::time::{Backoff, MonotonicClock};
 
 /// How long one read of the joint feed waits when nothing has arrived.
 const READ_WAIT: Duration = Duration::from_millis(1);
@@ -82,8 +82,8 @@ impl Drop for ProgramWorker {
 pub struct RobotCell {
     setup: RobotSetup,
     recording_config: MeasureConfig,
-    /// The program and the Dashboard Server's address.
-    program: Option<(String, String)>,
+    /// The Dashboard Server's address, when a program is named.
+    dashboard_addr: Option<String>,
     session_dir: PathBuf,
     last_session_dir: PathBuf,
     started: Instant,
@@ -92,13 +92,12 @@ pub struct RobotCell {
     /// takes the connect and handshake timeouts, which the frame loop must not wait out.
     opening: Option<Receiver<Result<Box<dyn JointSource + Send>, JointError>>>,
     reopen_at: Instant,
-    backoff: Duration,
+    backoff: Backoff,
     stops: StopDetector,
     /// When the last reading came (or the feed was opened).
     last_reading: Instant,
     /// The latest reading's joints, rad.
     latest_q: Vec<f64>,
-    latest_moving: bool,
     last_moving_report_s: f64,
     /// A `sim:` scenario renders the robot at these joints.
     sim_joints: Option<SharedJoints>,
@@ -117,12 +116,12 @@ impl RobotCell {
     pub fn new(config: &RunConfig, sim_joints: Option<SharedJoints>) -> Option<RobotCell> {
         let setup = config.robot.clone()?;
         let recording_config = config.recording_config()?;
-        let program = config.ur_program.as_ref().map(|p| {
+        let dashboard_addr = config.ur_program.as_ref().map(|p| {
             let rtde = match setup.joints.source() {
                 crate::config::sections::JointSourceSpec::Rtde { addr } => addr.clone(),
                 other => other.describe(),
             };
-            (p.program.clone(), p.dashboard_addr(&rtde))
+            p.dashboard_addr(&rtde)
         });
         let dir = config.state_dir.join("recalibration");
         let stops = StopDetector::new(setup.stillness.clone())
@@ -133,16 +132,15 @@ impl RobotCell {
             last_session_dir: dir.join("last-session"),
             setup,
             recording_config,
-            program,
+            dashboard_addr,
             started: now,
             joints: None,
             opening: None,
             reopen_at: now,
-            backoff: Duration::from_secs(1),
+            backoff: Backoff::new(Duration::from_secs(1), Duration::from_secs(30)),
             stops,
             last_reading: now,
             latest_q: Vec::new(),
-            latest_moving: false,
             last_moving_report_s: f64::NEG_INFINITY,
             sim_joints,
             recording: None,
@@ -150,11 +148,6 @@ impl RobotCell {
             program_worker: None,
             solve: None,
         })
-    }
-
-    /// The recalibration's session directory.
-    pub fn session_dir(&self) -> &Path {
-        &self.session_dir
     }
 
     /// Creates or continues the session.
@@ -289,7 +282,7 @@ impl RobotCell {
                     app.note_info(format!("joint feed {spec}: connected"));
                     self.joints = Some(j);
                     self.last_reading = Instant::now();
-                    self.backoff = Duration::from_secs(1);
+                    self.backoff.succeeded();
                     return true;
                 }
                 Err(e) => {
@@ -321,11 +314,10 @@ impl RobotCell {
         app.note_warning(format!(
             "joint feed {}: {reason}; the robot is not watched until it is back (retrying in {} s)",
             self.setup.joints.source().describe(),
-            self.backoff.as_secs()
+            self.backoff.peek().as_secs()
         ));
         self.joints = None;
-        self.reopen_at = Instant::now() + self.backoff;
-        self.backoff = (self.backoff * 2).min(Duration::from_secs(30));
+        self.reopen_at = Instant::now() + self.backoff.failed();
     }
 
     fn on_sample(
@@ -349,15 +341,12 @@ impl RobotCell {
         // A bad reading (not finite, time going back) changes nothing and is not fatal.
         let _ = self.stops.on_joints(s);
         self.latest_q.clone_from(&s.q_rad);
-        self.latest_moving = s.qd_rad_s.as_ref().is_some_and(|qd| {
-            qd.iter()
-                .any(|v| v.abs() >= self.setup.stillness.qd_threshold_rad_s)
-        });
         if let Some(rec) = &mut self.recording {
             let result = rec.on_sample(self.started.elapsed(), s);
             self.after_recording_step(app, result.err().map(|e| e.to_string()), monitor_s, unix_s)?;
         }
-        if self.latest_moving
+        // Moving by the stillness rule itself (a feed without qd too).
+        if !self.stops.last_sample_still()
             && app.is_recalibrating()
             && monitor_s - self.last_moving_report_s >= MOVING_REPORT_INTERVAL_S
         {
@@ -481,8 +470,8 @@ impl RobotCell {
     ) -> Result<(), ApplianceError> {
         match action {
             Action::StartProgram(program) => {
-                let addr = match &self.program {
-                    Some((_, addr)) => addr.clone(),
+                let addr = match &self.dashboard_addr {
+                    Some(addr) => addr.clone(),
                     None => {
                         return app.recalibration_input(
                             Input::ProgramFailed("no Dashboard Server address".into()),

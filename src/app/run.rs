@@ -38,6 +38,7 @@ use crate::publish::requests::CommandAuth;
 use crate::publish::{rfc3339, LatencyMs, StatsPayload};
 use crate::sim::scenario::{Scenario, ScenarioRenderer};
 use crate::store::calibration::CalibrationRecord;
+use crate::time::Backoff;
 use crate::vision::tracking::marker_contrast;
 use crate::vision::uncertainty::position_sigma_mm;
 use crate::vision::{FramePipeline, VisionError};
@@ -469,7 +470,7 @@ pub fn run_with_controls(
     let mut monitor_s = 0.0f64;
     let started = Instant::now();
     let ms_since_start = || started.elapsed().as_millis() as u64;
-    let mut backoff = Duration::from_secs(1);
+    let mut backoff = Backoff::new(Duration::from_secs(1), Duration::from_secs(30));
     let flush_notes = |app: &mut Appliance| {
         for (level, note) in app.take_notes() {
             match level {
@@ -509,12 +510,11 @@ pub fn run_with_controls(
                 let reason = e.to_string();
                 tracing::warn!(
                     "camera fault: {reason}; retrying in {} s",
-                    backoff.as_secs()
+                    backoff.peek().as_secs()
                 );
                 app.set_state("fault", Some(reason.clone()), unix_now_s());
                 service.status(&format!("camera fault: {reason}"));
-                wait_before_open = Some(backoff);
-                backoff = (backoff * 2).min(Duration::from_secs(30));
+                wait_before_open = Some(backoff.failed());
                 continue;
             }
         };
@@ -559,13 +559,12 @@ pub fn run_with_controls(
                     let reason = e.to_string();
                     tracing::warn!(
                         "camera fault: {reason}; reopening in {} s",
-                        backoff.as_secs()
+                        backoff.peek().as_secs()
                     );
                     app.set_state("fault", Some(reason.clone()), unix_now_s());
                     service.status(&format!("camera fault: {reason}"));
                     stats.dropped += 1;
-                    wait_before_open = Some(backoff);
-                    backoff = (backoff * 2).min(Duration::from_secs(30));
+                    wait_before_open = Some(backoff.failed());
                     break;
                 }
             };
@@ -599,7 +598,7 @@ pub fn run_with_controls(
                 )?;
             }
             events += report.events as u64;
-            backoff = Duration::from_secs(1);
+            backoff.succeeded();
             service.frame_processed(Instant::now());
             stats.add(t0.elapsed().as_secs_f64() * 1e3);
             if monitor_s - stats.since_s >= config.stats_interval_s {

@@ -96,6 +96,9 @@ impl Gate {
             .filter(|(_, u)| **u)
             .map(|(n, _)| *n)
             .collect();
+        // The parameters that fail their own limit: a pair with one of them says nothing more
+        // (and an undetermined parameter's numbers are not correlations).
+        let mut failed_parameters: Vec<&str> = Vec::new();
         for p in &s.parameters {
             let (limit, what) = match (p.name, p.unit) {
                 ("x0" | "y0" | "z0", _) => (self.max_base_std_mm, "base"),
@@ -119,28 +122,16 @@ impl Gate {
                     "{what} parameter {} has std {std:.3} {}, above the limit of {limit} {}",
                     p.name, p.unit, p.unit
                 )),
-                Some(_) => {}
+                Some(_) => continue,
             }
+            failed_parameters.push(p.name);
         }
-        // A pair with a parameter that already failed says nothing more (and an undetermined
-        // parameter's numbers are not correlations).
-        let failed_before: Vec<&str> = s
-            .parameters
-            .iter()
-            .filter(|p| {
-                failures
-                    .iter()
-                    .any(|f| f.contains(&format!("parameter {} ", p.name)))
-            })
-            .map(|p| p.name)
-            .collect();
         for (i, j, r) in s.covariance.strong_correlations() {
             let n = &s.covariance.names;
-            if failed_before.contains(&n[i]) || failed_before.contains(&n[j]) {
+            if failed_parameters.contains(&n[i]) || failed_parameters.contains(&n[j]) {
                 continue;
             }
             if !within(r.abs(), self.max_correlation) {
-                let n = &s.covariance.names;
                 failures.push(format!(
                     "{} and {} are {:.4} correlated, above the limit of {}: the data cannot tell them apart",
                     n[i],

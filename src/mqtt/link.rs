@@ -22,6 +22,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use crate::time::Backoff;
 use rumqttc::{
     Client, Event, LastWill, MqttOptions, Outgoing, Packet, QoS, TlsConfiguration, Transport,
 };
@@ -222,7 +223,7 @@ impl MqttLink {
         let thread = std::thread::Builder::new()
             .name("mqtt-link".into())
             .spawn(move || {
-                let mut backoff = Duration::from_millis(500);
+                let mut backoff = Backoff::new(Duration::from_millis(500), Duration::from_secs(30));
                 for event in connection.iter() {
                     if stop_thread.load(Ordering::Relaxed) {
                         // Keep driving until the disconnect has gone out, then leave.
@@ -232,7 +233,7 @@ impl MqttLink {
                     }
                     let out = match event {
                         Ok(Event::Incoming(Packet::ConnAck(_))) => {
-                            backoff = Duration::from_millis(500);
+                            backoff.succeeded();
                             Some(LinkEvent::Connected)
                         }
                         Ok(Event::Incoming(Packet::PubAck(ack))) => Some(LinkEvent::Acked {
@@ -256,12 +257,12 @@ impl MqttLink {
                                 break;
                             }
                             // Sleep in small steps so a stop is not held up by the backoff.
+                            let wait = backoff.failed();
                             let mut slept = Duration::ZERO;
-                            while slept < backoff && !stop_thread.load(Ordering::Relaxed) {
+                            while slept < wait && !stop_thread.load(Ordering::Relaxed) {
                                 std::thread::sleep(Duration::from_millis(50));
                                 slept += Duration::from_millis(50);
                             }
-                            backoff = (backoff * 2).min(Duration::from_secs(30));
                             None
                         }
                     };

@@ -39,6 +39,12 @@ impl StopDetector {
         })
     }
 
+    /// Whether the last joint reading was still (the stillness rule: every |qd| below the
+    /// threshold, or the finite difference where a source has no qd); false before any.
+    pub fn last_sample_still(&self) -> bool {
+        self.stillness.last_sample_still()
+    }
+
     /// Stops accepted so far.
     pub fn stops(&self) -> usize {
         self.stillness.poses_captured()

@@ -760,7 +760,7 @@ fn a_robot_recalibration_installs_only_a_passed_result_and_says_what_changed() {
     app.install_calibration(old.clone()).unwrap();
 
     // A failing gate: the old calibration stays in force and the reason is the event's.
-    app.start_recalibration(Trigger::Button, 3.0, 1_765_630_003.0)
+    app.recalibration_input(Input::Start(Trigger::Button), 3.0, 1_765_630_003.0)
         .unwrap();
     assert_eq!(app.state().0, "calibrating");
     assert_eq!(
@@ -789,7 +789,8 @@ fn a_robot_recalibration_installs_only_a_passed_result_and_says_what_changed() {
     assert_eq!(app.state().0, "running");
 
     // A passing one: installed, and the event says how far base and tool moved.
-    app.start_recalibration(Trigger::Button, 8.0, t).unwrap();
+    app.recalibration_input(Input::Start(Trigger::Button), 8.0, t)
+        .unwrap();
     app.take_robot_actions();
     app.recalibration_input(Input::ProgramStarted, 9.0, t)
         .unwrap();

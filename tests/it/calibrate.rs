@@ -154,7 +154,7 @@ use cellwatch::calibrate::{CalibrateOptions, Calibration};
 use cellwatch::store::session::Session;
 use cellwatch::vision::RenderOptions;
 
-use crate::support::{cellwatch, scratch_dir};
+use crate::support::{cellwatch, cellwatch_json, scratch_dir};
 
 struct Errors {
     base_mm: f64,
@@ -326,13 +326,7 @@ fn calibrate_cli_prints_json_with_images_and_rejected_and_bad_sessions_exit_2() 
     let dir = render_session("cli_session", &cell, 12, 1, 3);
     // One unreadable image is rejected with its reason, not fatal.
     std::fs::write(dir.join("images/pose011_f0.png"), b"not a png").unwrap();
-    let out = cellwatch(&["calibrate", dir.to_str().unwrap(), "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = cellwatch_json(&["calibrate", dir.to_str().unwrap(), "--json"]);
     assert_eq!(v["model"], "bundle");
     assert_eq!(v["images"].as_array().unwrap().len(), 11);
     let rejected = v["rejected"].as_array().unwrap();
@@ -462,13 +456,7 @@ fn calibrate_rejects_images_whose_size_is_not_the_cameras() {
         &cellwatch::vision::GreyImage::filled(1, 1, 128),
     )
     .unwrap();
-    let out = cellwatch(&["calibrate", dir.to_str().unwrap(), "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = cellwatch_json(&["calibrate", dir.to_str().unwrap(), "--json"]);
     assert_eq!(
         v["images"].as_array().unwrap().len(),
         10,

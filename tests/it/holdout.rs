@@ -12,7 +12,7 @@ use cellwatch::solve::rigid::{self, RigidOptions};
 use cellwatch::solve::{self, Observation, Solution};
 use cellwatch::store::measurement_log::{write_native, MeasurementLog};
 
-use crate::support::{cellwatch, scratch_dir, vsb_dataset};
+use crate::support::{cellwatch, cellwatch_json, scratch_dir, vsb_dataset};
 
 fn recording(stops: usize, frames: usize) -> Recording {
     Recording {
@@ -167,13 +167,7 @@ fn identify_reports_the_held_out_error_in_its_json_and_text() {
     std::fs::write(&path, write_native(&log)).unwrap();
     let path = path.to_str().unwrap();
 
-    let out = cellwatch(&["identify", "--robot", "ur3", "--log", path, "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = cellwatch_json(&["identify", "--robot", "ur3", "--log", path, "--json"]);
     let h = &v["held_out"];
     assert_eq!(h["poses"], 12);
     assert_eq!(h["measurements"], 24);
@@ -237,7 +231,7 @@ fn identify_reports_the_held_out_error_in_its_json_and_text() {
     // and a finding says why.
     let few = dir.join("three.csv");
     std::fs::write(&few, write_native(&log[..6])).unwrap();
-    let out = cellwatch(&[
+    let v = cellwatch_json(&[
         "identify",
         "--robot",
         "ur3",
@@ -245,12 +239,6 @@ fn identify_reports_the_held_out_error_in_its_json_and_text() {
         few.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["held_out"].is_null(), "{}", v["held_out"]);
     let findings = v["findings"].to_string();
     assert!(
@@ -378,13 +366,7 @@ fn calibrate_reports_the_held_out_error_in_its_json_and_text() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let out = cellwatch(&["calibrate", d, "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = cellwatch_json(&["calibrate", d, "--json"]);
     let h = &v["held_out"];
     assert_eq!(h["poses"], 12, "{h}");
     assert_eq!(h["folds"].as_array().unwrap().len(), 5);

@@ -48,6 +48,20 @@ pub fn cellwatch(args: &[&str]) -> Output {
         .expect("run cellwatch binary")
 }
 
+/// Runs the `cellwatch` binary, which must succeed (its stderr in the message otherwise), and
+/// reads its standard output as one JSON value.
+#[allow(dead_code)]
+pub fn cellwatch_json(args: &[&str]) -> serde_json::Value {
+    let out = cellwatch(args);
+    assert!(
+        out.status.success(),
+        "cellwatch {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("cellwatch {args:?}: not JSON: {e}"))
+}
+
 /// A fresh empty directory under the target dir for one test.
 #[allow(dead_code)]
 pub fn scratch_dir(name: &str) -> PathBuf {

@@ -10,7 +10,7 @@ use cellwatch::vision::rig::{rigs_from_toml_str, rigs_to_toml};
 use cellwatch::vision::{render, CameraModel, Distortion, RenderOptions, Rig, RigInScene};
 use nalgebra::Vector3;
 
-use crate::support::{cellwatch, scratch_dir};
+use crate::support::{cellwatch, cellwatch_json, scratch_dir};
 
 const CAMERA_YAML: &str = "%YAML:1.0
 ---
@@ -391,19 +391,13 @@ fn detect_command_prints_the_interface_json_and_fails_on_unreadable_images() {
     .unwrap();
 
     let good = dir.join("images/pose000_f0.png");
-    let out = cellwatch(&[
+    let v = cellwatch_json(&[
         "detect",
         good.to_str().unwrap(),
         "--session",
         dir.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let entry = &v["images"][0];
     assert_eq!(entry["image"], good.to_str().unwrap());
     assert_eq!(entry["markers"].as_array().unwrap().len(), 4);
