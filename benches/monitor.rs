@@ -19,6 +19,7 @@ use criterion::{black_box, criterion_group, criterion_main, Criterion};
 
 use cellwatch::app::appliance::Appliance;
 use cellwatch::app::run::{appliance_options, open_source, FrameWork};
+use cellwatch::appliance::Now;
 use cellwatch::config::run::RunConfig;
 use cellwatch::geometry::Pose;
 use cellwatch::monitor::{ComponentSpec, Monitor, MonitorOptions, View};
@@ -35,7 +36,7 @@ struct Cell {
 fn demo_cell() -> Cell {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("demo/run.toml");
     let config = RunConfig::from_file(&path).expect("demo/run.toml");
-    let mut source = open_source(&config).expect("the demo scenario");
+    let mut source = open_source(&config, &Default::default()).expect("the demo scenario");
     let frames = (0..FRAMES)
         .map(|_| source.next_frame().unwrap().unwrap().image.clone())
         .collect();
@@ -123,18 +124,19 @@ fn bench(c: &mut Criterion) {
     let state = std::env::temp_dir().join(format!("cw-bench-monitor-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&state);
     let mut options = appliance_options(&cell.config);
-    options.state_dir = state.clone();
     options.state_interval_s = 1e9;
-    let mut app = Appliance::open(options, None, None).unwrap();
+    let mut app = Appliance::open(&state, options, None, None).unwrap();
     let mut work = FrameWork::new(&cell.config).unwrap();
     let mut now_s = 0.0;
+    let at = |s: f64| Now {
+        monitor_s: s,
+        unix_s: 1.8e9 + s,
+    };
     // Into the steady state: tracking established, references established and stored.
     for _ in 0..3 {
         for image in &cell.frames {
             now_s += 0.1;
-            work.frame(&mut app, image, now_s, 1.8e9 + now_s)
-                .unwrap()
-                .unwrap();
+            work.frame(&mut app, image, at(now_s)).unwrap().unwrap();
         }
     }
     group.bench_function("steady_state_loop", |b| {
@@ -142,7 +144,7 @@ fn bench(c: &mut Criterion) {
             k = (k + 1) % FRAMES;
             now_s += 0.1;
             let report = work
-                .frame(&mut app, black_box(&cell.frames[k]), now_s, 1.8e9 + now_s)
+                .frame(&mut app, black_box(&cell.frames[k]), at(now_s))
                 .unwrap()
                 .unwrap();
             black_box(report.events)

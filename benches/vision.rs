@@ -51,7 +51,7 @@ fn scene(width: u32, height: u32) -> (CameraModel, Vec<Rig>, GreyImage) {
         pose([0.3, 0.0, 0.0], [-250.0, -170.0, 1000.0]),
         pose([0.0, -0.3, 0.4], [250.0, -170.0, 1000.0]),
     ];
-    let patterns = MarkerPatterns::for_rigs(&rigs).unwrap();
+    let patterns = MarkerPatterns::for_markers(cellwatch::vision::rig::marker_keys(&rigs)).unwrap();
     let items: Vec<RigInScene> = rigs
         .iter()
         .zip(poses)

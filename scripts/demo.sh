@@ -46,20 +46,24 @@ fi
 # The appliance: `cellwatch run` watches the virtual cell of demo/scenario.toml (fixture-a is
 # pushed 3 mm at 6 s, an arm hides the pallet from 9 to 12 s, the light dims at 10 s) and
 # reports over MQTT. Unless CELLWATCH_DEMO_BROKER names a broker (mqtt://HOST:PORT), the demo
-# starts its own, `cellwatch broker` (embedded, loopback only), on a free port; what a
-# subscriber (mosquitto_sub) receives is printed as it arrives.
+# starts mosquitto (installed by deps.sh) on a free loopback port, anonymous and keeping
+# nothing, and stops it at the end; what a subscriber (mosquitto_sub) receives is printed as it
+# arrives.
 echo
 echo "== the appliance: cellwatch run on the demo cell (demo/run.toml), 16 s of frames"
 rm -rf target/demo/state
 broker_url=${CELLWATCH_DEMO_BROKER:-}
 broker_pid=""
+stop_broker() { if [ -n "$broker_pid" ]; then kill "$broker_pid" 2>/dev/null || true; fi; broker_pid=""; }
+trap stop_broker EXIT
 if [ -z "$broker_url" ]; then
   # A loopback port nothing listens on (bash's /dev/tcp: no other tool needed).
   for _ in $(seq 100); do
     port=$(shuf -i 20000-60000 -n 1)
     (echo > "/dev/tcp/127.0.0.1/$port") 2>/dev/null || break
   done
-  $cw broker --port "$port" > /dev/null 2> "$work/broker.log" &
+  printf 'listener %s 127.0.0.1\nallow_anonymous true\npersistence false\n' "$port" > "$work/mosquitto.conf"
+  /usr/sbin/mosquitto -c "$work/mosquitto.conf" > "$work/broker.log" 2>&1 &
   broker_pid=$!
   broker_url="mqtt://127.0.0.1:$port"
   for _ in $(seq 50); do (echo > "/dev/tcp/127.0.0.1/$port") 2>/dev/null && break; sleep 0.1; done
@@ -67,7 +71,7 @@ if [ -z "$broker_url" ]; then
     cat "$work/broker.log" >&2
     exit 1
   fi
-  echo "(the demo's broker: cellwatch broker --port $port; CELLWATCH_DEMO_BROKER=mqtt://HOST:PORT uses yours)"
+  echo "(the demo's broker: mosquitto on 127.0.0.1:$port; CELLWATCH_DEMO_BROKER=mqtt://HOST:PORT uses yours)"
 fi
 host_port=${broker_url#mqtt://}
 sed "s|mqtt://127.0.0.1:1883|$broker_url|" demo/run.toml > demo/.run-local.toml
@@ -79,6 +83,6 @@ $cw run --config demo/.run-local.toml --exit-at-end
 sleep 0.5
 kill "$sub_pid" 2>/dev/null || true
 pkill -f "mosquitto_sub -h ${host_port%:*} -p ${host_port##*:}" 2>/dev/null || true
-[ -n "$broker_pid" ] && kill "$broker_pid" 2>/dev/null || true
+stop_broker
 rm -f demo/.run-local.toml
 echo "(the retained states: mosquitto_sub -h HOST -p PORT -v -t 'cellwatch/demo-cell/component/+/state')"

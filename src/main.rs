@@ -12,7 +12,7 @@
 //! (`cellwatch identify ... | head -1`): as with other Unix tools, the run then ends quietly,
 //! with the status of the job itself (0 when it succeeded).
 //!
-//! The long-running commands (`run`, `broker`) log through `tracing` to stderr: one plain line
+//! The long-running command (`run`) logs through `tracing` to stderr: one plain line
 //! per record, no colours, `--log-level` or else `RUST_LOG` (default `info`). The line starts
 //! with its UTC time and level; when stderr is the journal (`JOURNAL_STREAM` names it, as
 //! systemd sets it) journald stamps the time itself, so the line starts with the syslog
@@ -60,9 +60,6 @@ enum Command {
     Record(cli::record::RecordArgs),
     /// Validate a config file and print what it resolved to (exit 2 when it is not valid).
     CheckConfig(cli::check_config::CheckConfigArgs),
-    /// The demo's MQTT broker on 127.0.0.1:PORT (loopback only, not for production) until
-    /// SIGTERM or SIGINT.
-    Broker(cli::broker::BrokerArgs),
 }
 
 /// The exit status of each kind of error (see the module docs).
@@ -92,10 +89,8 @@ fn main() -> ExitCode {
             }
         }
     };
-    match &args.command {
-        Command::Run(a) => init_logs(a.log_level),
-        Command::Broker(a) => init_logs(a.log_level),
-        _ => {}
+    if let Command::Run(a) = &args.command {
+        init_logs(a.log_level);
     }
     let progress = Progress::to_stderr();
     let result = match &args.command {
@@ -109,7 +104,6 @@ fn main() -> ExitCode {
         Command::Run(a) => cli::run::run(a),
         Command::Record(a) => cli::record::run(a, &progress),
         Command::CheckConfig(a) => cli::check_config::run(a).map(Outcome::success),
-        Command::Broker(a) => cli::broker::run(a),
     };
     let Outcome { stdout, mut errors } =
         result.unwrap_or_else(|e| Outcome::failed(String::new(), e));
@@ -134,19 +128,14 @@ fn main() -> ExitCode {
     ExitCode::from(status)
 }
 
-/// The log filter: `--log-level`, else `RUST_LOG`, else `info`. The embedded broker's own
-/// records (rumqttd: one per connection) show from `debug` on, or when `RUST_LOG` names them.
+/// The log filter: `--log-level`, else `RUST_LOG`, else `info`.
 fn log_filter(level: Option<LogLevel>, rust_log: Option<&str>) -> Result<EnvFilter, String> {
-    let quiet_broker = |level: &str| match level {
-        "error" | "warn" | "info" => format!("{level},rumqttd=warn"),
-        _ => level.to_string(),
-    };
     match (level, rust_log.map(str::trim).filter(|v| !v.is_empty())) {
-        (Some(l), _) => Ok(EnvFilter::new(quiet_broker(l.directive()))),
+        (Some(l), _) => Ok(EnvFilter::new(l.directive())),
         (None, Some(v)) => EnvFilter::try_new(v).map_err(|e| {
             format!("RUST_LOG={v:?} is not a log filter ({e}): give a level (error, warn, info, debug, trace) or --log-level")
         }),
-        (None, None) => Ok(EnvFilter::new(quiet_broker("info"))),
+        (None, None) => Ok(EnvFilter::new("info")),
     }
 }
 
@@ -190,12 +179,12 @@ where
     }
 }
 
-/// Installs the log subscriber of `run` and `broker` (see the module docs).
+/// Installs the log subscriber of `run` (see the module docs).
 fn init_logs(level: Option<LogLevel>) {
     let rust_log = std::env::var("RUST_LOG").ok();
     let filter = log_filter(level, rust_log.as_deref()).unwrap_or_else(|e| {
         let _ = writeln!(std::io::stderr(), "cellwatch: {e}; logging at info");
-        EnvFilter::new("info,rumqttd=warn")
+        EnvFilter::new("info")
     });
     let journal = stderr_is_journal(std::env::var("JOURNAL_STREAM").ok().as_deref());
     let logs = tracing_subscriber::fmt()

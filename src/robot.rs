@@ -9,8 +9,10 @@
 
 use nalgebra::{DMatrix, Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
+use toml::Spanned;
 
 use crate::geometry::Pose;
+use crate::limits;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RobotError {
@@ -119,22 +121,82 @@ pub fn preset_standard_dh(name: &str) -> Option<Vec<StandardDhJoint>> {
     ])
 }
 
-#[derive(Deserialize)]
+/// A `[robot]` table as written, the one raw form of a robot (config files, session.toml,
+/// scenario files and robot files all use it): `model = "<preset>"`, or `mdh =
+/// [[alpha_prev_rad, a_prev_mm, d_mm, theta_offset_rad], ...]` with an optional `name`. Spanned,
+/// so an error can name the line; [`RobotModel::from_table`] validates it.
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RobotToml {
-    #[serde(default)]
-    name: Option<String>,
-    #[serde(default)]
-    model: Option<String>,
-    #[serde(default)]
-    mdh: Option<Vec<Vec<f64>>>,
+pub struct RobotTable {
+    pub name: Option<String>,
+    pub model: Option<Spanned<String>>,
+    pub mdh: Option<Spanned<Vec<Vec<f64>>>>,
 }
 
-#[derive(Deserialize)]
-struct RobotTomlFile {
-    robot: Option<RobotToml>,
-    #[serde(flatten)]
-    top: std::collections::BTreeMap<String, toml::Value>,
+/// What is wrong with a `[robot]` table: the key, the byte offset of its value when known, and
+/// the message. Config files and session.toml turn it into their own error.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotProblem {
+    pub key: &'static str,
+    pub at: Option<usize>,
+    pub message: String,
+}
+
+impl RobotModel {
+    /// The robot model a `[robot]` table describes. Every mdh length is a cell position (mm, within
+    /// 100 m) and every angle within two turns (`crate::limits`).
+    pub fn from_table(raw: &RobotTable) -> Result<RobotModel, RobotProblem> {
+        match (&raw.model, &raw.mdh) {
+            (Some(m), Some(_)) => Err(RobotProblem {
+                key: "[robot]",
+                at: Some(m.span().start),
+                message: "give either model = \"<preset>\" or mdh = [...], not both".into(),
+            }),
+            (Some(m), None) => RobotModel::preset(m.get_ref()).map_err(|e| RobotProblem {
+                key: "[robot] model",
+                at: Some(m.span().start),
+                message: e.to_string(),
+            }),
+            (None, Some(rows)) => {
+                let at = Some(rows.span().start);
+                for (i, row) in rows.get_ref().iter().enumerate() {
+                    for (j, v) in row.iter().enumerate() {
+                        let checked = if j == 1 || j == 2 {
+                            limits::position_mm(*v)
+                        } else {
+                            limits::joint_rad(*v)
+                        };
+                        if let Err(e) = checked {
+                            return Err(RobotProblem {
+                                key: "[robot] mdh",
+                                at,
+                                message: format!("row {} value {}: {e}", i + 1, j + 1),
+                            });
+                        }
+                    }
+                }
+                let name = raw.name.as_deref().unwrap_or("custom");
+                RobotModel::from_mdh_rows(name, rows.get_ref(), "[robot] mdh").map_err(|e| {
+                    RobotProblem {
+                        key: "[robot] mdh",
+                        at,
+                        message: match e {
+                            RobotError::Invalid { message, .. } => message,
+                            other => other.to_string(),
+                        },
+                    }
+                })
+            }
+            (None, None) => Err(RobotProblem {
+                key: "[robot]",
+                at: None,
+                message:
+                    "no robot model: add model = \"ur3\" or mdh = [[alpha_prev_rad, a_prev_mm, \
+                      d_mm, theta_offset_rad], ...]"
+                        .into(),
+            }),
+        }
+    }
 }
 
 impl RobotModel {
@@ -226,50 +288,49 @@ impl RobotModel {
     }
 
     /// Parses the text of a robot file: either a top-level `mdh = [[...], ...]` (optionally
-    /// `name`), or a `[robot]` table as in session.toml (`model = "<preset>"` or `mdh = [...]`).
-    /// `origin` (the file's path) is only used in messages.
+    /// `name`) or `model = "<preset>"`, or a `[robot]` table as in session.toml (other tables
+    /// are then ignored). `origin` (the file's path) is only used in messages.
     pub fn from_toml_document(text: &str, origin: &str) -> Result<Self, RobotError> {
-        let file: RobotTomlFile = toml::from_str(text).map_err(|e| RobotError::Toml {
+        #[derive(Deserialize)]
+        struct WithRobotTable {
+            robot: RobotTable,
+        }
+        let toml_error = |e: toml::de::Error| RobotError::Toml {
             path: origin.into(),
             message: e.to_string(),
-        })?;
-        let table = match file.robot {
-            Some(t) => t,
-            None => {
-                let value = toml::Value::Table(file.top.into_iter().collect());
-                value
-                    .try_into()
-                    .map_err(|e: toml::de::Error| RobotError::Toml {
-                        path: origin.into(),
-                        message: e.to_string(),
-                    })?
-            }
         };
-        Self::from_toml_table(table, origin)
+        let document: toml::Table = toml::from_str(text).map_err(toml_error)?;
+        let table = if document.contains_key("robot") {
+            toml::from_str::<WithRobotTable>(text)
+                .map_err(toml_error)?
+                .robot
+        } else {
+            toml::from_str::<RobotTable>(text).map_err(toml_error)?
+        };
+        Self::from_toml_table(&table, origin)
     }
 
     /// Parses a robot model from TOML text (the `[robot]` table's contents or a whole file).
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, RobotError> {
-        let table: RobotToml = toml::from_str(text).map_err(|e| RobotError::Toml {
+        let table: RobotTable = toml::from_str(text).map_err(|e| RobotError::Toml {
             path: origin.into(),
             message: e.to_string(),
         })?;
-        Self::from_toml_table(table, origin)
+        Self::from_toml_table(&table, origin)
     }
 
-    fn from_toml_table(table: RobotToml, origin: &str) -> Result<Self, RobotError> {
-        match (table.model, table.mdh) {
-            (Some(_), Some(_)) => Err(RobotError::Invalid { origin: origin.into(), message: "give either `model` or `mdh`, not both".into() }),
-            (Some(model), None) => Self::preset(&model).map_err(|_| RobotError::UnknownPreset {
-                name: model,
+    /// [`RobotModel::from_table`] with its problem as an error naming `origin`.
+    fn from_toml_table(table: &RobotTable, origin: &str) -> Result<Self, RobotError> {
+        Self::from_table(table).map_err(|problem| match (&table.model, problem.key) {
+            (Some(model), "[robot] model") => RobotError::UnknownPreset {
+                name: model.get_ref().clone(),
                 origin: Some(origin.into()),
-            }),
-            (None, Some(rows)) => Self::from_mdh_rows(table.name.as_deref().unwrap_or("custom"), &rows, origin),
-            (None, None) => Err(RobotError::Invalid {
+            },
+            _ => RobotError::Invalid {
                 origin: origin.into(),
-                message: "no robot model: add `model = \"ur3\"` or `mdh = [[alpha_prev_rad, a_prev_mm, d_mm, theta_offset_rad], ...]`".into(),
-            }),
-        }
+                message: problem.message,
+            },
+        })
     }
 
     /// Number of joints.
@@ -486,5 +547,28 @@ mod tests {
         assert_eq!((top.name.as_str(), top.dof()), ("arm", 2));
         assert!(RobotModel::preset("kuka").is_err());
         assert!(RobotModel::is_preset("UR5e") && !RobotModel::is_preset("kuka"));
+    }
+
+    #[test]
+    fn a_robot_table_names_the_line_of_its_bad_value() {
+        let text = "# cellwatch\n[robot]\nmodel = \"ur99\"\n";
+        let raw: std::collections::BTreeMap<String, RobotTable> = toml::from_str(text).unwrap();
+        let p = RobotModel::from_table(&raw["robot"]).unwrap_err();
+        assert_eq!(p.key, "[robot] model");
+        assert_eq!(text[..p.at.unwrap()].matches('\n').count() + 1, 3);
+        assert!(p.message.contains("ur99"), "{p:?}");
+
+        let text = "[robot]\nmdh = [[0, 0, 1e9, 0]]\n";
+        let raw: std::collections::BTreeMap<String, RobotTable> = toml::from_str(text).unwrap();
+        let p = RobotModel::from_table(&raw["robot"]).unwrap_err();
+        assert!(
+            p.message.contains("row 1 value 3") && p.message.contains("100 m"),
+            "{p:?}"
+        );
+
+        let text = "[robot]\nmdh = [[0, 0, 100, 0], [1.5707963, 0, 0, 0]]\nname = \"two\"\n";
+        let raw: std::collections::BTreeMap<String, RobotTable> = toml::from_str(text).unwrap();
+        let m = RobotModel::from_table(&raw["robot"]).unwrap();
+        assert_eq!((m.name.as_str(), m.dof()), ("two", 2));
     }
 }

@@ -12,6 +12,7 @@
 //! sources (`now_ms` comes in).
 
 use crate::app::appliance::{Appliance, ApplianceError};
+use crate::appliance::{LogLevel, Now};
 use crate::hw::{Blinker, Button, Indication, Led, Press, PressClassifier};
 use crate::protocol::recalibration::{Input, Trigger};
 
@@ -50,44 +51,39 @@ impl Controls {
         &mut self,
         app: &mut Appliance,
         now_ms: u64,
-        monitor_s: f64,
-        unix_s: f64,
+        now: Now,
     ) -> Result<(), ApplianceError> {
         if let Some((button, classifier)) = self.button.as_mut() {
             match button.level() {
                 Ok(pressed) => {
                     self.button_failed = false;
                     match classifier.step(now_ms, pressed) {
-                        Some(Press::Short) => app.acknowledge(unix_s)?,
-                        Some(Press::Long) if app.is_recalibrating() => app.recalibration_input(
-                            Input::Cancel(Trigger::Button),
-                            monitor_s,
-                            unix_s,
-                        )?,
-                        Some(Press::Long) => app.recalibration_input(
-                            Input::Start(Trigger::Button),
-                            monitor_s,
-                            unix_s,
-                        )?,
+                        Some(Press::Short) => app.step(|core| core.acknowledge(now)),
+                        Some(Press::Long) if app.core().is_recalibrating() => app.step(|core| {
+                            core.recalibration_input(now, Input::Cancel(Trigger::Button))
+                        })?,
+                        Some(Press::Long) => app.step(|core| {
+                            core.recalibration_input(now, Input::Start(Trigger::Button))
+                        })?,
                         None => {}
                     }
                 }
                 Err(e) => {
                     if !self.button_failed {
-                        app.note_warning(format!("button: {e}; trying again"));
+                        app.note(LogLevel::Warn, &format!("button: {e}; trying again"));
                         self.button_failed = true;
                     }
                 }
             }
         }
-        app.recalibration_input(Input::Tick, monitor_s, unix_s)?;
+        app.step(|core| core.recalibration_input(now, Input::Tick))?;
         if let Some((led, blinker)) = self.led.as_mut() {
-            blinker.show(app.indication(monitor_s), now_ms);
+            blinker.show(app.core().indication(now.monitor_s), now_ms);
             match blinker.tick(led.as_mut(), now_ms) {
                 Ok(()) => self.led_failed = false,
                 Err(e) => {
                     if !self.led_failed {
-                        app.note_warning(format!("LED: {e}; trying again"));
+                        app.note(LogLevel::Warn, &format!("LED: {e}; trying again"));
                         self.led_failed = true;
                     }
                 }

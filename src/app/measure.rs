@@ -66,27 +66,23 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crate::capture::images::ImageDirSource;
-use crate::capture::sim::{SharedJoints, SimSource};
-use crate::capture::{CaptureError, Frame, FrameSource, SimScenario};
-use crate::config::sections::{CameraSource, JointSourceSpec};
+use crate::capture::sim::SharedJoints;
+use crate::capture::{CameraSourceSpec, CaptureError, Frame, FrameSource, SourceSetup};
 use crate::config::ConfigError;
-use crate::joints::mqtt::{MqttJointOptions, MqttJointSource};
-use crate::joints::replay::ReplaySource;
-use crate::joints::rtde::{RtdeClient, RtdeOptions};
 use crate::joints::{JointError, JointSample, JointSource, NextSample};
 use crate::protocol::measurement::{
-    Action, MeasurementError, MeasurementMachine, MeasurementOptions, StoredPose,
+    Action, MeasurementError, MeasurementMachine, MeasurementOptions,
 };
-use crate::robot::RobotModel;
-use crate::sim::virtual_cell::VirtualCell;
 use crate::store::atomic_file::sync_dir;
 use crate::store::image_file::save_grey_png;
-use crate::store::lock::{DirLock, LockError, LOCK_FILE};
-use crate::store::session::{self, NewFrame, Session, SessionError, SessionHeader};
+use crate::store::lock::{DirLock, LockError};
+use crate::store::session::{self, NewFrame, SessionError};
 use crate::time::{Clock, MonotonicClock, RecordingClock, SharedClock};
-use crate::vision::rig::{rigs_from_toml_str, rigs_to_toml};
-use crate::vision::{CameraModel, FramePipeline, RenderOptions, VisionError};
+use crate::vision::{FramePipeline, VisionError};
+
+mod session_dir;
+
+use session_dir::{lock_and_prepare, Existing};
 
 pub use crate::config::MeasureConfig;
 pub use crate::protocol::measurement::EndReason;
@@ -302,31 +298,6 @@ pub fn run_with(
     Ok(summary)
 }
 
-/// Locks `out` for this process and creates or continues its session (see the module docs).
-fn lock_and_prepare(
-    config: &MeasureConfig,
-    out: &Path,
-    log: &mut dyn FnMut(&str),
-) -> Result<(DirLock, Existing), MeasureError> {
-    if let Err(e) = check_out_dir(out) {
-        // Another run may be creating its session there right now: say so rather than that the
-        // directory is not a session (the lock file is already there, so this writes nothing).
-        if out.join(LOCK_FILE).is_file() {
-            drop(DirLock::acquire(out, "measure")?);
-        }
-        return Err(e);
-    }
-    std::fs::create_dir_all(out).map_err(|e| MeasureError::OutDir {
-        dir: out.display().to_string(),
-        message: format!("cannot create the session directory: {e}"),
-    })?;
-    let lock = DirLock::acquire(out, "measure")?;
-    // Looked at again under the lock: another run may have changed it meanwhile.
-    check_out_dir(out)?;
-    let existing = prepare_session(config, out, log)?;
-    Ok((lock, existing))
-}
-
 /// The sources the config names, on the machine's monotonic clock (or a replay's own).
 pub fn open_sources(config: &MeasureConfig) -> Result<Sources, MeasureError> {
     let clock = MonotonicClock::shared();
@@ -335,30 +306,23 @@ pub fn open_sources(config: &MeasureConfig) -> Result<Sources, MeasureError> {
         error,
     };
     let spec = config.joints().source();
-    let joints = open_joints(spec, config.joints().timeout(), clock.clone(), "measure")
+    let joints = crate::joints::open(spec, config.joints().timeout(), clock.clone(), "measure")
         .map_err(joints_err)?;
-    let (camera, joint_state): (Box<dyn FrameSource>, _) = match config.camera().source() {
-        CameraSource::Images(dir) => (Box::new(ImageDirSource::open(dir)?), None),
-        CameraSource::Sim(SimScenario::Default) => {
-            let sim = sim_camera(config)?;
-            let state = sim.joints();
-            (Box::new(sim), Some(state))
-        }
-        CameraSource::V4l2(device) => (
-            crate::capture::open_v4l2(device, config.camera_model(), config.camera().fps())?,
-            None,
-        ),
-        CameraSource::Libcamera(index) => (
-            crate::capture::open_libcamera(*index, config.camera_model(), config.camera().fps())?,
-            None,
-        ),
-        CameraSource::Sim(SimScenario::File(path)) => {
-            return Err(MeasureError::Capture(CaptureError::Spec {
-                spec: format!("sim:{}", path.display()),
-                message: "scenario files are for `cellwatch run`; measure renders the robot with sim:default".into(),
-            }))
-        }
-    };
+    // A rendered cell (sim:) shows the robot at the latest reading: the loop sets these.
+    let joint_state = SharedJoints::new();
+    let camera = crate::capture::open(
+        config.camera().source(),
+        &SourceSetup {
+            camera: config.camera_model(),
+            fps: config.camera().fps(),
+            exposure_us: config.camera().exposure_us(),
+            rigs: config.rigs(),
+            world_rig: config.world_rig_index(),
+            robot: Some((config.robot(), config.tool_rig_index())),
+            joints: &joint_state,
+        },
+    )?;
+    let joint_state = config.camera().is_sim().then_some(joint_state);
     let pacing = if spec.is_recorded() {
         Pacing::Recorded {
             fps: config.camera().fps(),
@@ -372,243 +336,6 @@ pub fn open_sources(config: &MeasureConfig) -> Result<Sources, MeasureError> {
         joint_state,
         pacing,
     })
-}
-
-/// The joint source `spec` names, on `clock`; `tag` goes into an MQTT client id
-/// (`cellwatch-TAG-PID`). A replay's gaps may be at most `timeout` long.
-pub fn open_joints(
-    spec: &JointSourceSpec,
-    timeout: Duration,
-    clock: SharedClock,
-    tag: &str,
-) -> Result<Box<dyn JointSource + Send>, JointError> {
-    Ok(match spec {
-        JointSourceSpec::Rtde { addr } => Box::new(RtdeClient::connect_with_clock(
-            addr,
-            RtdeOptions::default(),
-            clock,
-        )?),
-        JointSourceSpec::Mqtt { host, port, topic } => {
-            let mut opts = MqttJointOptions::new(host.clone(), *port, topic.clone());
-            opts.client_id = format!("cellwatch-{tag}-{}", std::process::id());
-            Box::new(MqttJointSource::connect_with_clock(opts, clock)?)
-        }
-        // Read again (it was checked when the config was read): the file may be large and is
-        // cheap to parse, and the config stays a plain value.
-        JointSourceSpec::Replay(path) => Box::new(ReplaySource::open_with_max_gap(
-            path,
-            timeout.as_secs_f64(),
-        )?),
-    })
-}
-
-/// The virtual cell's camera for `sim:default`, showing the rigs the session records.
-pub fn sim_camera(config: &MeasureConfig) -> Result<SimSource, MeasureError> {
-    let model = *config.camera_model();
-    let mut cell = VirtualCell::new(config.robot().clone(), 1, model.width_px, model.height_px);
-    cell.cameras[0].model = model;
-    cell.world_rig = config.world().clone();
-    cell.tool_rig = config.tool().clone();
-    Ok(SimSource::new(cell, RenderOptions::default(), "default")?)
-}
-
-// ---------------------------------------------------------------------------------------------
-// The session directory
-
-/// What is in DIR when the measurement starts.
-struct Existing {
-    next_pose: i64,
-    poses: Vec<StoredPose>,
-    repaired_tail: bool,
-    dropped_incomplete_pose: Option<(i64, usize)>,
-}
-
-/// Refuses a DIR that is not a directory, or is non-empty and holds no session, before
-/// anything is written there (the lock file included).
-fn check_out_dir(out: &Path) -> Result<(), MeasureError> {
-    let out_err = |message: String| MeasureError::OutDir {
-        dir: out.display().to_string(),
-        message,
-    };
-    if out.join(session::SESSION_FILE).is_file() || !out.exists() {
-        return Ok(());
-    }
-    if !out.is_dir() {
-        return Err(out_err("exists and is not a directory".into()));
-    }
-    let entries = std::fs::read_dir(out).map_err(|e| out_err(format!("cannot list: {e}")))?;
-    for entry in entries {
-        let entry = entry.map_err(|e| out_err(format!("cannot list: {e}")))?;
-        let name = entry.file_name();
-        // What an interrupted start leaves: an empty images/ and the lock file.
-        let is_empty_images = name == "images"
-            && std::fs::read_dir(entry.path()).is_ok_and(|mut d| d.next().is_none());
-        if !is_empty_images && name != LOCK_FILE {
-            return Err(out_err(format!(
-                "the directory is not empty and holds no session ({} is missing); choose a new \
-                 or empty directory",
-                session::SESSION_FILE
-            )));
-        }
-    }
-    Ok(())
-}
-
-/// Creates the session, or checks and prepares an existing one for continuing (under the
-/// lock). Nothing in an existing session is changed before its setup is known to match.
-fn prepare_session(
-    config: &MeasureConfig,
-    out: &Path,
-    log: &mut dyn FnMut(&str),
-) -> Result<Existing, MeasureError> {
-    let dir = out.display().to_string();
-    let mut existing = Existing {
-        next_pose: 0,
-        poses: Vec::new(),
-        repaired_tail: false,
-        dropped_incomplete_pose: None,
-    };
-    if !out.join(session::SESSION_FILE).is_file() {
-        create_session(config, out)?;
-        return Ok(existing);
-    }
-    let cannot = |error: SessionError| MeasureError::ExistingSession {
-        dir: dir.clone(),
-        error,
-    };
-    let setup = Session::read_setup(out).map_err(cannot)?;
-    check_same_setup(config, &setup).map_err(|m| MeasureError::OutDir {
-        dir: dir.clone(),
-        message: format!(
-            "holds a session measured with a different {m}; use a new --out directory, or the \
-             config the session was started with"
-        ),
-    })?;
-    let poses_path = out.join(session::POSES_FILE);
-    if !poses_path.is_file() || !session::has_pose_rows(out)? {
-        log(&format!(
-            "{dir}: the session holds no poses yet; starting it afresh"
-        ));
-        create_session(config, out)?;
-        return Ok(existing);
-    }
-    existing.repaired_tail = session::repair_torn_tail(out)?;
-    if existing.repaired_tail {
-        log(&format!(
-            "{}: dropped a torn last line (an interrupted write)",
-            poses_path.display()
-        ));
-    }
-    if !session::has_pose_rows(out)? {
-        log(&format!(
-            "{dir}: the session holds no poses yet; starting it afresh"
-        ));
-        create_session(config, out)?;
-        return Ok(existing);
-    }
-    let stored = Session::read(out).map_err(cannot)?;
-    // Poses in file order with their frame count and joints.
-    let mut poses: Vec<(i64, usize, Vec<f64>)> = Vec::new();
-    for f in &stored.frames {
-        match poses.iter_mut().find(|(p, _, _)| *p == f.pose) {
-            Some((_, n, _)) => *n += 1,
-            None => poses.push((f.pose, 1, f.q_rad.clone())),
-        }
-    }
-    let k = config.stillness().frames_per_pose;
-    let complete = &poses[..poses.len() - 1];
-    if let Some((p, n, _)) = complete.iter().find(|(_, n, _)| *n != k) {
-        return Err(MeasureError::OutDir {
-            dir,
-            message: format!(
-                "holds a session whose pose {p} has {n} frames, but [protocol] frames_per_pose = \
-                 {k}; continue it with the frames_per_pose it was measured with, or use a new \
-                 --out directory"
-            ),
-        });
-    }
-    if let Some((pose, rows)) = session::drop_incomplete_last_pose(out, k)? {
-        log(&format!(
-            "{}: the last pose, {pose}, has only {rows} of {k} rows (an interrupted write); \
-             dropped it to measure it again",
-            poses_path.display()
-        ));
-        existing.dropped_incomplete_pose = Some((pose, rows));
-        poses.pop();
-    }
-    if poses.is_empty() {
-        log(&format!(
-            "{dir}: the session holds no poses yet; starting it afresh"
-        ));
-        create_session(config, out)?;
-        return Ok(existing);
-    }
-    existing.next_pose = poses.iter().map(|(p, _, _)| p + 1).max().unwrap_or(0);
-    existing.poses = poses
-        .into_iter()
-        .map(|(pose, _, q_rad)| StoredPose { pose, q_rad })
-        .collect();
-    log(&format!(
-        "{dir}: continuing the session: {} poses stored, next is pose {}",
-        existing.poses.len(),
-        existing.next_pose
-    ));
-    Ok(existing)
-}
-
-fn create_session(config: &MeasureConfig, out: &Path) -> Result<(), MeasureError> {
-    let cameras = [("camera".to_string(), *config.camera_model())];
-    let header = SessionHeader {
-        robot_toml: session::robot_toml(config.robot()),
-        cameras: &cameras,
-        rigs: config.rigs(),
-        world_rig: &config.world().name,
-        tool_rig: &config.tool().name,
-        dof: config.robot().dof(),
-    };
-    Ok(session::create(out, &header)?)
-}
-
-/// `Err(what differs)` unless the stored session was set up as this config would set it up.
-/// The config's side goes through the session file format, so values compare as stored.
-fn check_same_setup(config: &MeasureConfig, s: &Session) -> Result<(), String> {
-    let here = Path::new(session::SESSION_FILE);
-    let robot = RobotModel::from_toml_str(&session::robot_toml(config.robot()), "[robot]")
-        .map_err(|e| format!("robot ({e})"))?;
-    if robot != s.robot {
-        return Err(format!(
-            "robot (session: '{}' with {} joints; config: '{}' with {} joints, or other DH values)",
-            s.robot.name,
-            s.robot.dof(),
-            robot.name,
-            robot.dof()
-        ));
-    }
-    let camera = CameraModel::from_yaml_str(&config.camera_model().to_yaml_string(), here)
-        .map_err(|e| format!("camera ({e})"))?;
-    if s.cameras.len() != 1 || s.cameras[0].model != camera {
-        return Err("camera (the intrinsics differ from the session's camera.yaml, or it has several cameras)".into());
-    }
-    let rigs = rigs_from_toml_str(
-        &rigs_to_toml(&[config.world().clone(), config.tool().clone()]),
-        here,
-    )
-    .map_err(|e| format!("rig set ({e})"))?;
-    if *s.world() != rigs[0] {
-        return Err(format!(
-            "world rig (session: '{}'; config: '{}', or other markers)",
-            s.world().name,
-            rigs[0].name
-        ));
-    }
-    if *s.tool() != rigs[1] {
-        return Err(format!(
-            "tool rig (session: '{}'; config: '{}', or other markers)",
-            s.tool().name,
-            rigs[1].name
-        ));
-    }
-    Ok(())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -963,7 +690,7 @@ impl<'a> Run<'a> {
                 .camera
                 .next_frame()
                 .map_err(|e| match self.config.camera().source() {
-                    CameraSource::Images(_) => MeasureError::BadFrame(e),
+                    CameraSourceSpec::Images(_) => MeasureError::BadFrame(e),
                     _ => MeasureError::Capture(e),
                 })?;
         let Some(frame) = next else {

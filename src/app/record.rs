@@ -12,12 +12,9 @@ use std::time::Instant;
 
 use crate::app::run::{open_source, RunError};
 use crate::config::run::RunConfig;
-use crate::config::sections::CameraSource;
 use crate::store::atomic_file::write_atomically;
 use crate::store::image_file::save_grey_png;
-
-/// The timestamps file of a recording.
-pub const TIMESTAMPS_FILE: &str = "timestamps.csv";
+use crate::store::recording::TIMESTAMPS_FILE;
 
 /// Records `frames` frames; returns how many were written (fewer when a finite source ends).
 pub fn record(
@@ -36,11 +33,9 @@ pub fn record(
         }
     }
     std::fs::create_dir_all(out).map_err(|e| setup(e.to_string()))?;
-    let mut source = open_source(config).map_err(|e| RunError::Setup(e.to_string()))?;
-    let live = matches!(
-        config.camera.source(),
-        CameraSource::V4l2(_) | CameraSource::Libcamera(_)
-    );
+    let mut source = open_source(config, &crate::capture::sim::SharedJoints::new())
+        .map_err(|e| RunError::Setup(e.to_string()))?;
+    let live = config.camera.source().is_live();
     let fps = config.camera.fps();
     let started = Instant::now();
     let mut times = String::from("frame,t_s\n");
@@ -69,19 +64,4 @@ pub fn record(
     write_atomically(&out.join(TIMESTAMPS_FILE), times.as_bytes())
         .map_err(|e| setup(e.to_string()))?;
     Ok(written)
-}
-
-/// The frame times of a recording (`timestamps.csv` in its directory), if it has them.
-pub fn read_timestamps(dir: &Path) -> Option<Vec<f64>> {
-    let text = crate::store::read_file::read_text(&dir.join(TIMESTAMPS_FILE)).ok()?;
-    let mut times = Vec::new();
-    for line in text.lines().skip(1) {
-        let t: f64 = line.split(',').nth(1)?.trim().parse().ok()?;
-        crate::limits::time_s(t).ok()?;
-        if times.last().is_some_and(|last| t < *last) {
-            return None;
-        }
-        times.push(t);
-    }
-    Some(times)
 }

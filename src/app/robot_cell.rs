@@ -30,7 +30,8 @@ use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
 use crate::app::appliance::{Appliance, ApplianceError};
-use crate::app::measure::{open_joints, Recording};
+use crate::app::measure::Recording;
+use crate::appliance::{LogLevel, Now};
 use crate::capture::sim::SharedJoints;
 use crate::capture::Frame;
 use crate::config::robot_cell::RobotSetup;
@@ -118,7 +119,7 @@ impl RobotCell {
         let recording_config = config.recording_config()?;
         let dashboard_addr = config.ur_program.as_ref().map(|p| {
             let rtde = match setup.joints.source() {
-                crate::config::sections::JointSourceSpec::Rtde { addr } => addr.clone(),
+                crate::joints::JointSourceSpec::Rtde { addr } => addr.clone(),
                 other => other.describe(),
             };
             p.dashboard_addr(&rtde)
@@ -173,21 +174,16 @@ impl RobotCell {
 
     /// Before a frame: the joint readings that arrived, news of the program and the solve,
     /// and the recalibration's robot actions.
-    pub fn before_frame(
-        &mut self,
-        app: &mut Appliance,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
-        self.drain_joints(app, monitor_s, unix_s)?;
-        self.hear_program(app, monitor_s, unix_s)?;
-        self.hear_solve(app, monitor_s, unix_s)?;
+    pub fn before_frame(&mut self, app: &mut Appliance, now: Now) -> Result<(), ApplianceError> {
+        self.drain_joints(app, now)?;
+        self.hear_program(app, now)?;
+        self.hear_solve(app, now)?;
         if let Some(shared) = &self.sim_joints {
             if !self.latest_q.is_empty() {
                 shared.set(&self.latest_q);
             }
         }
-        self.carry_out(app, monitor_s, unix_s)
+        self.carry_out(app, now)
     }
 
     /// After a frame: `camera_from_world` the world rig's usable view, `camera_from_tool` the
@@ -200,29 +196,23 @@ impl RobotCell {
         camera_from_world: Option<&Pose>,
         camera_from_tool: Option<&Pose>,
         world_seen: bool,
-        monitor_s: f64,
-        unix_s: f64,
+        now: Now,
     ) -> Result<(), ApplianceError> {
         if let Some(rec) = &mut self.recording {
             let result = rec.on_frame(self.started.elapsed(), frame, camera_from_tool, world_seen);
-            self.after_recording_step(app, result.err().map(|e| e.to_string()), monitor_s, unix_s)?;
+            self.after_recording_step(app, result.err().map(|e| e.to_string()), now)?;
         }
         if let Some(stop) = self.stops.on_frame(camera_from_world, camera_from_tool) {
-            if !app.is_recalibrating() && stop.q_rad.len() == self.robot().dof() {
+            if !app.core().is_recalibrating() && stop.q_rad.len() == self.robot().dof() {
                 let base_from_flange = self.robot().base_from_flange(&stop.q_rad);
-                app.on_robot_stop(&base_from_flange, &stop.world_from_tool, unix_s)?;
+                app.step(|core| core.on_robot_stop(now, &base_from_flange, &stop.world_from_tool));
             }
         }
-        self.carry_out(app, monitor_s, unix_s)
+        self.carry_out(app, now)
     }
 
     /// Drains the joint feed (opening it when it is due).
-    fn drain_joints(
-        &mut self,
-        app: &mut Appliance,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
+    fn drain_joints(&mut self, app: &mut Appliance, now: Now) -> Result<(), ApplianceError> {
         if self.joints.is_none() && !self.hear_opening(app) {
             return Ok(());
         }
@@ -237,7 +227,7 @@ impl RobotCell {
             match joints.next_sample(READ_WAIT) {
                 Ok(NextSample::Sample(s)) => {
                     self.last_reading = Instant::now();
-                    self.on_sample(app, &s, monitor_s, unix_s)?
+                    self.on_sample(app, &s, now)?
                 }
                 // A feed that stays open but falls silent (a controller that hangs, a network
                 // that drops packets) is opened again.
@@ -279,7 +269,7 @@ impl RobotCell {
             match opened {
                 Ok(j) => {
                     let spec = self.setup.joints.source().describe();
-                    app.note_info(format!("joint feed {spec}: connected"));
+                    app.note(LogLevel::Info, &format!("joint feed {spec}: connected"));
                     self.joints = Some(j);
                     self.last_reading = Instant::now();
                     self.backoff.succeeded();
@@ -300,7 +290,12 @@ impl RobotCell {
             let spawned = thread::Builder::new()
                 .name("cellwatch-joints".into())
                 .spawn(move || {
-                    let _ = tx.send(open_joints(&spec, timeout, MonotonicClock::shared(), "run"));
+                    let _ = tx.send(crate::joints::open(
+                        &spec,
+                        timeout,
+                        MonotonicClock::shared(),
+                        "run",
+                    ));
                 });
             match spawned {
                 Ok(_) => self.opening = Some(rx),
@@ -311,11 +306,14 @@ impl RobotCell {
     }
 
     fn joint_feed_failed(&mut self, app: &mut Appliance, reason: String) {
-        app.note_warning(format!(
+        app.note(
+            LogLevel::Warn,
+            &format!(
             "joint feed {}: {reason}; the robot is not watched until it is back (retrying in {} s)",
             self.setup.joints.source().describe(),
             self.backoff.peek().as_secs()
-        ));
+        ),
+        );
         self.joints = None;
         self.reopen_at = Instant::now() + self.backoff.failed();
     }
@@ -324,8 +322,7 @@ impl RobotCell {
         &mut self,
         app: &mut Appliance,
         s: &JointSample,
-        monitor_s: f64,
-        unix_s: f64,
+        now: Now,
     ) -> Result<(), ApplianceError> {
         if s.q_rad.len() != self.robot().dof() {
             self.joint_feed_failed(
@@ -343,15 +340,15 @@ impl RobotCell {
         self.latest_q.clone_from(&s.q_rad);
         if let Some(rec) = &mut self.recording {
             let result = rec.on_sample(self.started.elapsed(), s);
-            self.after_recording_step(app, result.err().map(|e| e.to_string()), monitor_s, unix_s)?;
+            self.after_recording_step(app, result.err().map(|e| e.to_string()), now)?;
         }
         // Moving by the stillness rule itself (a feed without qd too).
         if !self.stops.last_sample_still()
-            && app.is_recalibrating()
-            && monitor_s - self.last_moving_report_s >= MOVING_REPORT_INTERVAL_S
+            && app.core().is_recalibrating()
+            && now.monitor_s - self.last_moving_report_s >= MOVING_REPORT_INTERVAL_S
         {
-            self.last_moving_report_s = monitor_s;
-            app.recalibration_input(Input::RobotMoving, monitor_s, unix_s)?;
+            self.last_moving_report_s = now.monitor_s;
+            app.step(|core| core.recalibration_input(now, Input::RobotMoving))?;
         }
         Ok(())
     }
@@ -361,37 +358,32 @@ impl RobotCell {
         &mut self,
         app: &mut Appliance,
         error: Option<String>,
-        monitor_s: f64,
-        unix_s: f64,
+        now: Now,
     ) -> Result<(), ApplianceError> {
         let Some(rec) = &mut self.recording else {
             return Ok(());
         };
         for note in rec.take_notes() {
-            app.note_info(format!("recalibration: {note}"));
+            app.note(LogLevel::Info, &format!("recalibration: {note}"));
         }
         if let Some(e) = error {
             self.recording = None;
-            return app.recalibration_input(Input::RecordingFailed(e), monitor_s, unix_s);
+            app.step(|core| core.recalibration_input(now, Input::RecordingFailed(e)))?;
+            return Ok(());
         }
         let poses = rec.poses_in_session();
         if poses != self.recorded_poses {
             self.recorded_poses = poses;
-            app.recalibration_input(Input::PoseStored { poses }, monitor_s, unix_s)?;
+            app.step(|core| core.recalibration_input(now, Input::PoseStored { poses }))?;
         }
         if rec.ended().is_some() {
             self.recording = None;
-            app.recalibration_input(Input::RecordingEnded { poses }, monitor_s, unix_s)?;
+            app.step(|core| core.recalibration_input(now, Input::RecordingEnded { poses }))?;
         }
         Ok(())
     }
 
-    fn hear_program(
-        &mut self,
-        app: &mut Appliance,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
+    fn hear_program(&mut self, app: &mut Appliance, now: Now) -> Result<(), ApplianceError> {
         let Some(worker) = &self.program_worker else {
             return Ok(());
         };
@@ -414,15 +406,11 @@ impl RobotCell {
                 Input::ProgramFailed(reason)
             }
         };
-        app.recalibration_input(input, monitor_s, unix_s)
+        app.step(|core| core.recalibration_input(now, input))?;
+        Ok(())
     }
 
-    fn hear_solve(
-        &mut self,
-        app: &mut Appliance,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
+    fn hear_solve(&mut self, app: &mut Appliance, now: Now) -> Result<(), ApplianceError> {
         let Some((rx, _)) = &self.solve else {
             return Ok(());
         };
@@ -434,21 +422,17 @@ impl RobotCell {
         if let Some((_, handle)) = self.solve.take() {
             let _ = handle.join();
         }
-        let ts = crate::publish::rfc3339(unix_s);
+        let ts = crate::publish::rfc3339(now.unix_s);
         let record = result.and_then(|value| {
             CalibrationRecord::new(value, ts, "field recalibration".into(), None)
                 .map_err(|e| format!("the new calibration is not usable: {e}"))
         });
-        app.recalibration_solved(record, monitor_s, unix_s)
+        app.step(|core| core.recalibration_solved(now, record))?;
+        Ok(())
     }
 
     /// The recalibration's robot actions, in order.
-    fn carry_out(
-        &mut self,
-        app: &mut Appliance,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
+    fn carry_out(&mut self, app: &mut Appliance, now: Now) -> Result<(), ApplianceError> {
         // An action may lead to inputs whose actions come back here: until none is left.
         loop {
             let actions = app.take_robot_actions();
@@ -456,31 +440,26 @@ impl RobotCell {
                 return Ok(());
             }
             for action in actions {
-                self.act(app, action, monitor_s, unix_s)?;
+                self.act(app, action, now)?;
             }
         }
     }
 
-    fn act(
-        &mut self,
-        app: &mut Appliance,
-        action: Action,
-        monitor_s: f64,
-        unix_s: f64,
-    ) -> Result<(), ApplianceError> {
+    fn act(&mut self, app: &mut Appliance, action: Action, now: Now) -> Result<(), ApplianceError> {
         match action {
             Action::StartProgram(program) => {
                 let addr = match &self.dashboard_addr {
                     Some(addr) => addr.clone(),
                     None => {
-                        return app.recalibration_input(
-                            Input::ProgramFailed("no Dashboard Server address".into()),
-                            monitor_s,
-                            unix_s,
-                        )
+                        let input = Input::ProgramFailed("no Dashboard Server address".into());
+                        app.step(|core| core.recalibration_input(now, input))?;
+                        return Ok(());
                     }
                 };
-                app.note_info(format!("recalibration: starting {program} through {addr}"));
+                app.note(
+                    LogLevel::Info,
+                    &format!("recalibration: starting {program} through {addr}"),
+                );
                 self.program_worker = Some(start_program(
                     addr,
                     program,
@@ -495,10 +474,13 @@ impl RobotCell {
                     // A session of another setup (the config changed since it was cut short)
                     // cannot be continued: it is put aside and a new one begun.
                     Err(e) if e.is_input_error() && self.session_dir.exists() => {
-                        app.note_warning(format!(
+                        app.note(
+                            LogLevel::Warn,
+                            &format!(
                             "recalibration: {e}; the old session goes to {} and a new one begins",
                             self.last_session_dir.display()
-                        ));
+                        ),
+                        );
                         let _ = std::fs::remove_dir_all(&self.last_session_dir);
                         std::fs::rename(&self.session_dir, &self.last_session_dir)
                             .map_err(|e| crate::app::measure::MeasureError::OutDir {
@@ -513,17 +495,19 @@ impl RobotCell {
                     Ok(rec) => {
                         // A continued session's poses count (PoseStored) at once.
                         self.recording = Some(rec);
-                        self.after_recording_step(app, None, monitor_s, unix_s)?;
-                        app.note_info(format!(
-                            "recalibration: recording into {}",
-                            self.session_dir.display()
-                        ));
+                        self.after_recording_step(app, None, now)?;
+                        app.note(
+                            LogLevel::Info,
+                            &format!(
+                                "recalibration: recording into {}",
+                                self.session_dir.display()
+                            ),
+                        );
                     }
-                    Err(e) => app.recalibration_input(
-                        Input::RecordingFailed(e.to_string()),
-                        monitor_s,
-                        unix_s,
-                    )?,
+                    Err(e) => {
+                        let input = Input::RecordingFailed(e.to_string());
+                        app.step(|core| core.recalibration_input(now, input))?
+                    }
                 }
             }
             Action::EndRecording => self.recording = None,
@@ -531,7 +515,10 @@ impl RobotCell {
                 let (tx, rx) = mpsc::channel();
                 let (dir, last) = (self.session_dir.clone(), self.last_session_dir.clone());
                 let gate = self.setup.gate.clone();
-                app.note_info(format!("recalibration: solving {}", dir.display()));
+                app.note(
+                    LogLevel::Info,
+                    &format!("recalibration: solving {}", dir.display()),
+                );
                 let handle =
                     thread::Builder::new()
                         .name("cellwatch-solve".into())
@@ -545,15 +532,15 @@ impl RobotCell {
                 match handle {
                     Ok(h) => self.solve = Some((rx, h)),
                     Err(e) => {
-                        app.recalibration_solved(
-                            Err(format!("cannot start the solve: {e}")),
-                            monitor_s,
-                            unix_s,
-                        )?;
+                        let result = Err(format!("cannot start the solve: {e}"));
+                        app.step(|core| core.recalibration_solved(now, result))?;
                     }
                 }
             }
-            other => app.note_warning(format!("recalibration: {other:?} is not the robot's")),
+            other => app.note(
+                LogLevel::Warn,
+                &format!("recalibration: {other:?} is not the robot's"),
+            ),
         }
         Ok(())
     }

@@ -19,16 +19,14 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sha2::{Digest, Sha256};
 
-use crate::app::appliance::{Appliance, ApplianceError, ApplianceOptions, NoteLevel, StepReport};
+use crate::app::appliance::{Appliance, ApplianceError};
 use crate::app::controls::Controls;
 use crate::app::robot_cell::RobotCell;
 use crate::app::service::{Service, StopSignal};
-use crate::capture::images::ImageDirSource;
-use crate::capture::scenario::ScenarioSource;
+use crate::appliance::{ApplianceOptions, LogLevel, Now, StepReport, DEFAULT_OUTBOX_CAPACITY};
 use crate::capture::sim::SharedJoints;
-use crate::capture::{CaptureError, FrameSource, SimScenario};
+use crate::capture::{CaptureError, FrameSource, SourceSetup};
 use crate::config::run::RunConfig;
-use crate::config::sections::CameraSource;
 use crate::geometry::Pose;
 use crate::hw::gpiocdev::{GpioButton, GpioLed};
 use crate::monitor::View;
@@ -36,7 +34,6 @@ use crate::mqtt::link::{read_pem, LinkOptions, MqttLink, TlsFiles};
 use crate::protocol::recalibration::RecalibrationOptions;
 use crate::publish::requests::CommandAuth;
 use crate::publish::{rfc3339, LatencyMs, StatsPayload};
-use crate::sim::scenario::{Scenario, ScenarioRenderer};
 use crate::store::calibration::CalibrationRecord;
 use crate::time::Backoff;
 use crate::vision::tracking::marker_contrast;
@@ -84,45 +81,25 @@ fn unix_now_s() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-/// Opens the configured frame source.
-pub fn open_source(config: &RunConfig) -> Result<Box<dyn FrameSource>, CaptureError> {
-    open_source_with_joints(config, &SharedJoints::new())
-}
-
-/// [`open_source`] whose `sim:` scenario renders its robot at the joints in `joints` (the
-/// robot room sets them to its latest reading).
-pub fn open_source_with_joints(
+/// Opens the configured frame source; a `sim:` cell renders its robot at the joints in
+/// `joints` (the robot room sets them to its latest reading).
+pub fn open_source(
     config: &RunConfig,
     joints: &SharedJoints,
 ) -> Result<Box<dyn FrameSource>, CaptureError> {
-    match config.camera.source() {
-        CameraSource::Images(dir) => Ok(Box::new(ImageDirSource::open(dir)?)),
-        CameraSource::Sim(SimScenario::File(path)) => {
-            let spec = || format!("sim:{}", path.display());
-            let text = crate::store::read_file::read_text(path).map_err(|e| CaptureError::Spec {
-                spec: spec(),
-                message: format!("cannot read the scenario: {e}"),
-            })?;
-            let names: Vec<&str> = config.rig_list().iter().map(|r| r.name.as_str()).collect();
-            let scenario = Scenario::from_toml_str(&text, &path.display().to_string(), &names)
-                .map_err(|e| CaptureError::Spec { spec: spec(), message: e.to_string() })?;
-            let world = &config.rig_list()[config.world_rig];
-            let renderer = ScenarioRenderer::new(scenario, *config.camera.model(), world, config.rig_list())
-                .map_err(|e| CaptureError::Spec { spec: spec(), message: e.to_string() })?;
-            let name = path.file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned());
-            Ok(Box::new(ScenarioSource::with_joints(renderer, &name, joints.clone())))
-        }
-        CameraSource::V4l2(device) => {
-            crate::capture::open_v4l2(device, config.camera.model(), config.camera.fps())
-        }
-        CameraSource::Libcamera(index) => {
-            crate::capture::open_libcamera(*index, config.camera.model(), config.camera.fps())
-        }
-        CameraSource::Sim(SimScenario::Default) => Err(CaptureError::Spec {
-            spec: "sim:default".into(),
-            message: "sim:default is the measurement cell; `run` renders a scenario file: sim:scenario.toml".into(),
-        }),
-    }
+    let robot = config.robot.as_ref().map(|r| (&r.model, r.tool_rig));
+    crate::capture::open(
+        config.camera.source(),
+        &SourceSetup {
+            camera: config.camera.model(),
+            fps: config.camera.fps(),
+            exposure_us: config.camera.exposure_us(),
+            rigs: config.rig_list(),
+            world_rig: config.world_rig,
+            robot,
+            joints,
+        },
+    )
 }
 
 /// `[robot] calibration`: a file whose content the store has not taken yet goes into force;
@@ -132,11 +109,7 @@ fn import_calibration_file(config: &RunConfig, app: &mut Appliance) -> Result<()
     let Some(file) = &config.calibration_file else {
         return Ok(());
     };
-    if app
-        .calibrations()
-        .has_file(&file.sha256)
-        .map_err(ApplianceError::from)?
-    {
+    if app.core().has_calibration_file(&file.sha256) {
         return Ok(());
     }
     let record = CalibrationRecord::new(
@@ -146,7 +119,11 @@ fn import_calibration_file(config: &RunConfig, app: &mut Appliance) -> Result<()
         Some(file.sha256.clone()),
     )
     .map_err(|e| RunError::Setup(format!("{}: {e}", file.path.display())))?;
-    app.install_calibration(record)?;
+    let now = Now {
+        monitor_s: 0.0,
+        unix_s: unix_now_s(),
+    };
+    app.step(|core| core.install_calibration(now, record));
     Ok(())
 }
 
@@ -161,7 +138,10 @@ fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
         .and_then(|b| match GpioButton::open(&b.line) {
             Ok(gpio) => Some((Box::new(gpio) as Box<dyn crate::hw::Button>, b.debounce_ms)),
             Err(e) => {
-                app.note_warning(format!("[button]: {e}; running without the button"));
+                app.note(
+                    LogLevel::Warn,
+                    &format!("[button]: {e}; running without the button"),
+                );
                 None
             }
         });
@@ -171,7 +151,10 @@ fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
         .and_then(|l| match GpioLed::open(&l.line) {
             Ok(gpio) => Some(Box::new(gpio) as Box<dyn crate::hw::Led>),
             Err(e) => {
-                app.note_warning(format!("[led]: {e}; running without the LED"));
+                app.note(
+                    LogLevel::Warn,
+                    &format!("[led]: {e}; running without the LED"),
+                );
                 None
             }
         });
@@ -268,7 +251,6 @@ pub fn appliance_options(config: &RunConfig) -> ApplianceOptions {
             .map(|b| format!("{b:02x}"))
             .collect(),
         state_interval_s: config.state_interval_s,
-        state_dir: config.state_dir.clone(),
         robot_watch: config.robot.as_ref().map(|r| r.watch.clone()),
         recalibration: match &config.robot {
             None => RecalibrationOptions::default(),
@@ -280,6 +262,7 @@ pub fn appliance_options(config: &RunConfig) -> ApplianceOptions {
                 path_end_s: r.path_end_s,
             },
         },
+        outbox_capacity: DEFAULT_OUTBOX_CAPACITY,
     }
 }
 
@@ -353,8 +336,7 @@ impl FrameWork {
         &mut self,
         app: &mut Appliance,
         image: &crate::vision::GreyImage,
-        monitor_s: f64,
-        unix_s: f64,
+        now: Now,
     ) -> Result<Result<StepReport, VisionError>, ApplianceError> {
         let camera = *self.pipeline.camera();
         let observation = match self.pipeline.process_tracked(image) {
@@ -408,15 +390,11 @@ impl FrameWork {
                 .filter(|p| usable(p))
                 .map(|p| p.camera_from_rig);
         }
-        let report = app.on_frame(
-            monitor_s,
-            unix_s,
-            &View {
-                camera_from_world: world,
-                camera_from_component: &self.view_poses,
-            },
-        )?;
-        app.set_state("running", None, unix_s);
+        let view = View {
+            camera_from_world: world,
+            camera_from_component: &self.view_poses,
+        };
+        let report = app.step(|core| core.on_frame(now, &view))?;
         Ok(Ok(report))
     }
 }
@@ -428,6 +406,69 @@ pub fn run(
     stop: &StopSignal,
 ) -> Result<RunSummary, RunError> {
     run_with_controls(config, exit_at_end, stop, None)
+}
+
+/// The clocks of the run loop: the monitor's (a recording's own timing, or the monotonic clock
+/// of a live camera) and the wall clock.
+struct LoopClock {
+    started: Instant,
+    live: bool,
+    fps: f64,
+    /// A recording's frame times (`timestamps.csv` of `cellwatch record`), by frame index.
+    recorded_s: Option<Vec<f64>>,
+    /// The monitor's clock at the last frame.
+    monitor_s: f64,
+}
+
+impl LoopClock {
+    fn new(config: &RunConfig) -> LoopClock {
+        let recorded_s = match config.camera.source() {
+            crate::capture::CameraSourceSpec::Images(dir) => {
+                match crate::store::recording::read_timestamps(dir) {
+                    Ok(times) => times,
+                    Err(e) => {
+                        tracing::warn!("{e}; the frames are timed at [camera] fps instead");
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+        LoopClock {
+            started: Instant::now(),
+            live: config.camera.source().is_live(),
+            fps: config.camera.fps(),
+            recorded_s,
+            monitor_s: 0.0,
+        }
+    }
+
+    /// Now, between frames (the monitor's clock stands at the last frame's).
+    fn now(&self) -> Now {
+        Now {
+            monitor_s: self.monitor_s,
+            unix_s: unix_now_s(),
+        }
+    }
+
+    /// Now, for frame `index`: recordings and rendered cells keep their own timing; a live
+    /// camera's frames are timed by the monotonic clock (a dropped frame must not slow the
+    /// clock down).
+    fn at_frame(&mut self, index: u64) -> Now {
+        self.monitor_s = if self.live {
+            self.started.elapsed().as_secs_f64()
+        } else {
+            match self.recorded_s.as_ref().and_then(|t| t.get(index as usize)) {
+                Some(t) => *t,
+                None => index as f64 / self.fps,
+            }
+        };
+        self.now()
+    }
+
+    fn ms_since_start(&self) -> u64 {
+        self.started.elapsed().as_millis() as u64
+    }
 }
 
 /// [`run`] with the button and LED given (tests: `hw::fake`) instead of the config's GPIO
@@ -442,15 +483,14 @@ pub fn run_with_controls(
         .map_err(|e| RunError::Setup(format!("state_dir {}: {e}", config.state_dir.display())))?;
     let _lock = crate::store::lock::DirLock::acquire(&config.state_dir, "run")
         .map_err(|e| RunError::Setup(e.to_string()))?;
-    let link = match link_options(config)? {
+    let (link, auth) = match link_options(config)? {
         None => (None, None),
         Some((opts, auth)) => {
             let link = MqttLink::start(opts).map_err(|e| RunError::Setup(e.to_string()))?;
             (Some(link), auth)
         }
     };
-    let options = appliance_options(config);
-    let mut app = Appliance::open(options, link.0, link.1)?;
+    let mut app = Appliance::open(&config.state_dir, appliance_options(config), link, auth)?;
     let mut service = Service::from_env();
     import_calibration_file(config, &mut app)?;
     let mut controls = match controls {
@@ -460,32 +500,30 @@ pub fn run_with_controls(
     let mut work = FrameWork::new(config)?;
     let sim_joints = SharedJoints::new();
     let mut robot = RobotCell::new(config, Some(sim_joints.clone()));
-    let fps = config.camera.fps();
-    let live = matches!(
-        config.camera.source(),
-        CameraSource::V4l2(_) | CameraSource::Libcamera(_)
-    );
+    let mut clock = LoopClock::new(config);
     let mut stats = Stats::default();
     let mut events = 0u64;
-    let mut monitor_s = 0.0f64;
-    let started = Instant::now();
-    let ms_since_start = || started.elapsed().as_millis() as u64;
     let mut backoff = Backoff::new(Duration::from_secs(1), Duration::from_secs(30));
-    let flush_notes = |app: &mut Appliance| {
-        for (level, note) in app.take_notes() {
-            match level {
-                NoteLevel::Info => tracing::info!("{note}"),
-                NoteLevel::Warn => tracing::warn!("{note}"),
-                NoteLevel::Error => tracing::error!("{note}"),
-            }
-        }
-    };
     tracing::info!(
         "cellwatch {} watching {} component(s) as {}",
         env!("CARGO_PKG_VERSION"),
         work.components(),
         config.device_id
     );
+    // Between frames (a source being reopened, a source that ended): the link, the button and
+    // the robot room are served every 100 ms.
+    let serve = |app: &mut Appliance,
+                 controls: &mut Controls,
+                 robot: &mut Option<RobotCell>,
+                 clock: &LoopClock|
+     -> Result<(), RunError> {
+        app.service_link(Duration::from_millis(100), clock.now())?;
+        controls.tick(app, clock.ms_since_start(), clock.now())?;
+        if let Some(r) = robot.as_mut() {
+            r.before_frame(app, clock.now())?;
+        }
+        Ok(())
+    };
     // After a source failed (opening it, or mid-stream): wait this long before opening it
     // again, serving the link meanwhile; doubles up to 30 s while it keeps failing.
     let mut wait_before_open: Option<Duration> = None;
@@ -496,15 +534,10 @@ pub fn run_with_controls(
                 if stop.requested() {
                     break 'outer "stopped by a signal".to_string();
                 }
-                app.service_link(Duration::from_millis(100), monitor_s, unix_now_s())?;
-                controls.tick(&mut app, ms_since_start(), monitor_s, unix_now_s())?;
-                if let Some(r) = robot.as_mut() {
-                    r.before_frame(&mut app, monitor_s, unix_now_s())?;
-                }
-                flush_notes(&mut app);
+                serve(&mut app, &mut controls, &mut robot, &clock)?;
             }
         }
-        let mut source = match open_source_with_joints(config, &sim_joints) {
+        let mut source = match open_source(config, &sim_joints) {
             Ok(s) => s,
             Err(e) => {
                 let reason = e.to_string();
@@ -512,8 +545,8 @@ pub fn run_with_controls(
                     "camera fault: {reason}; retrying in {} s",
                     backoff.peek().as_secs()
                 );
-                app.set_state("fault", Some(reason.clone()), unix_now_s());
                 service.status(&format!("camera fault: {reason}"));
+                app.step(|core| core.source_failed(clock.now(), reason));
                 wait_before_open = Some(backoff.failed());
                 continue;
             }
@@ -523,26 +556,21 @@ pub fn run_with_controls(
                 break 'outer "stopped by a signal".to_string();
             }
             if let Some(r) = robot.as_mut() {
-                r.before_frame(&mut app, monitor_s, unix_now_s())?;
+                r.before_frame(&mut app, clock.now())?;
             }
             let t0 = Instant::now();
             let frame = match source.next_frame() {
                 Ok(Some(f)) => f,
                 Ok(None) => {
                     if exit_at_end {
-                        app.flush(Duration::from_secs(15), monitor_s, unix_now_s())?;
+                        app.flush(Duration::from_secs(15), clock.now())?;
                         break 'outer "the source ended (--exit-at-end)".to_string();
                     }
                     tracing::warn!("the source ended; keeping the last states and serving commands until stopped");
-                    app.set_state("fault", Some("source ended".into()), unix_now_s());
                     service.status("source ended");
+                    app.step(|core| core.source_failed(clock.now(), "source ended".into()));
                     while !stop.requested() {
-                        app.service_link(Duration::from_millis(100), monitor_s, unix_now_s())?;
-                        controls.tick(&mut app, ms_since_start(), monitor_s, unix_now_s())?;
-                        if let Some(r) = robot.as_mut() {
-                            r.before_frame(&mut app, monitor_s, unix_now_s())?;
-                        }
-                        flush_notes(&mut app);
+                        serve(&mut app, &mut controls, &mut robot, &clock)?;
                     }
                     break 'outer "stopped by a signal after the source ended".to_string();
                 }
@@ -551,7 +579,7 @@ pub fn run_with_controls(
                 Err(e) if e.source_continues() => {
                     let reason = e.to_string();
                     tracing::warn!("bad frame: {reason}");
-                    app.set_state("fault", Some(reason), unix_now_s());
+                    app.step(|core| core.source_failed(clock.now(), reason));
                     stats.dropped += 1;
                     continue;
                 }
@@ -561,27 +589,20 @@ pub fn run_with_controls(
                         "camera fault: {reason}; reopening in {} s",
                         backoff.peek().as_secs()
                     );
-                    app.set_state("fault", Some(reason.clone()), unix_now_s());
                     service.status(&format!("camera fault: {reason}"));
+                    app.step(|core| core.source_failed(clock.now(), reason));
                     stats.dropped += 1;
                     wait_before_open = Some(backoff.failed());
                     break;
                 }
             };
-            // Recordings and the virtual cell keep their own timing; a live camera's frames are
-            // timed by the monotonic clock (a dropped frame must not slow the clock down).
-            monitor_s = if live {
-                started.elapsed().as_secs_f64()
-            } else {
-                frame.index as f64 / fps
-            };
-            let unix_s = unix_now_s();
-            let report = match work.frame(&mut app, &frame.image, monitor_s, unix_s)? {
+            let now = clock.at_frame(frame.index);
+            let report = match work.frame(&mut app, &frame.image, now)? {
                 Ok(r) => r,
                 Err(e) => {
                     let reason = format!("{}: {e}", frame.origin);
                     tracing::warn!("bad frame: {reason}");
-                    app.set_state("fault", Some(reason), unix_now_s());
+                    app.step(|core| core.source_failed(now, reason));
                     stats.dropped += 1;
                     continue;
                 }
@@ -593,16 +614,15 @@ pub fn run_with_controls(
                     work.camera_from_world(),
                     work.camera_from_tool(),
                     work.world_seen(),
-                    monitor_s,
-                    unix_s,
+                    now,
                 )?;
             }
             events += report.events as u64;
             backoff.succeeded();
             service.frame_processed(Instant::now());
             stats.add(t0.elapsed().as_secs_f64() * 1e3);
-            if monitor_s - stats.since_s >= config.stats_interval_s {
-                let span = (monitor_s - stats.since_s).max(1e-9);
+            if now.monitor_s - stats.since_s >= config.stats_interval_s {
+                let span = (now.monitor_s - stats.since_s).max(1e-9);
                 let payload = StatsPayload {
                     fps: stats.frames as f64 / span,
                     latency_ms: LatencyMs {
@@ -612,12 +632,12 @@ pub fn run_with_controls(
                     },
                     frames: stats.total_frames,
                     dropped_frames: stats.dropped,
-                    reconnects: app.reconnects(),
-                    outbox: app.outbox_len(),
-                    uptime_s: started.elapsed().as_secs_f64(),
-                    ts: rfc3339(unix_s),
+                    reconnects: app.core().reconnects(),
+                    outbox: app.core().outbox_len(),
+                    uptime_s: clock.started.elapsed().as_secs_f64(),
+                    ts: rfc3339(now.unix_s),
                 };
-                app.publish_stats(&payload);
+                app.step(|core| core.publish_stats(&payload));
                 service.status(&format!(
                     "watching {} component(s) at {:.1} fps",
                     work.components(),
@@ -626,18 +646,16 @@ pub fn run_with_controls(
                 stats = Stats {
                     total_frames: stats.total_frames,
                     dropped: stats.dropped,
-                    since_s: monitor_s,
+                    since_s: now.monitor_s,
                     ..Stats::default()
                 };
             }
-            app.service_link(Duration::ZERO, monitor_s, unix_s)?;
-            controls.tick(&mut app, ms_since_start(), monitor_s, unix_s)?;
-            flush_notes(&mut app);
+            app.service_link(Duration::ZERO, now)?;
+            controls.tick(&mut app, clock.ms_since_start(), now)?;
         }
     };
-    flush_notes(&mut app);
     service.stopping();
-    app.shutdown();
+    app.shutdown(clock.now());
     tracing::info!("stopped: {ended}");
     Ok(RunSummary {
         frames: stats.total_frames,

@@ -12,6 +12,7 @@
 pub mod advice;
 pub mod gate;
 pub mod mistakes;
+pub mod record;
 
 use std::collections::HashMap;
 

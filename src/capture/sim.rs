@@ -66,8 +66,11 @@ impl SimSource {
                 message: "the virtual cell has no camera".into(),
             });
         }
-        let patterns = MarkerPatterns::for_rigs(&[cell.world_rig.clone(), cell.tool_rig.clone()])
-            .map_err(|error| CaptureError::Frame {
+        let patterns = MarkerPatterns::for_markers(crate::vision::rig::marker_keys(&[
+            cell.world_rig.clone(),
+            cell.tool_rig.clone(),
+        ]))
+        .map_err(|error| CaptureError::Frame {
             source_name: spec.clone(),
             error,
         })?;
@@ -86,6 +89,12 @@ impl SimSource {
     /// The cell being rendered.
     pub fn cell(&self) -> &VirtualCell {
         &self.cell
+    }
+
+    /// The source reading its joints from `joints` (a handle its caller keeps).
+    pub fn with_joints(mut self, joints: SharedJoints) -> Self {
+        self.joints = joints;
+        self
     }
 
     /// The handle the source reads its joints from; set it to move the rendered robot.

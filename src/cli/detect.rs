@@ -12,7 +12,6 @@ use clap::Args;
 use super::{CliError, Outcome};
 use crate::report::detect::{detected_text, DetectOutput, DetectedImage, FailedImage, ImageEntry};
 use crate::store::image_file::load_grey_into;
-use crate::vision::rig::load_rigs_file;
 use crate::vision::{CameraModel, FramePipeline, GreyImage, Rig, VisionError};
 
 #[derive(Debug, Args)]
@@ -54,8 +53,8 @@ pub fn run(args: &DetectArgs) -> Result<Outcome, CliError> {
     let (camera, rigs) = match (&args.session, &args.camera, &args.rigs) {
         (Some(dir), _, _) => session_camera_and_rigs(dir)?,
         (None, Some(c), Some(r)) => {
-            let camera = CameraModel::from_yaml_file(c).map_err(vision)?;
-            let rigs = load_rigs_file(r).map_err(vision)?;
+            let camera = crate::store::camera_file::read(c).map_err(vision)?;
+            let rigs = crate::store::rig_file::read(r).map_err(vision)?;
             if rigs.is_empty() {
                 return Err(CliError::Usage(format!(
                     "{}: no [[board]] rigs",

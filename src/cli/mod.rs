@@ -10,7 +10,6 @@
 
 use std::path::PathBuf;
 
-pub mod broker;
 pub mod calibrate;
 pub mod check_config;
 pub mod detect;

@@ -7,7 +7,6 @@ use clap::{Args, Subcommand};
 
 use super::{CliError, Outcome};
 use crate::vision::dictionary::MarkerPatterns;
-use crate::vision::rig::load_rigs_file;
 use crate::vision::svg::planar_rig_svg;
 
 #[derive(Debug, Args)]
@@ -50,7 +49,7 @@ pub fn run(args: &RigArgs) -> Result<Outcome, CliError> {
 fn print(args: &PrintArgs) -> Result<String, CliError> {
     let margin_mm = crate::limits::finite_in(args.margin_mm, 0.0, MAX_MARGIN_MM)
         .map_err(|e| CliError::Usage(format!("--margin-mm {e}: give the white margin in mm")))?;
-    let rigs = load_rigs_file(&args.rigs)?;
+    let rigs = crate::store::rig_file::read(&args.rigs)?;
     let rig = match &args.board {
         Some(name) => rigs.iter().find(|r| &r.name == name).ok_or_else(|| {
             let names: Vec<&str> = rigs.iter().map(|r| r.name.as_str()).collect();
@@ -69,7 +68,8 @@ fn print(args: &PrintArgs) -> Result<String, CliError> {
             )))
         }
     };
-    let patterns = MarkerPatterns::for_rigs(std::slice::from_ref(rig))?;
+    let patterns =
+        MarkerPatterns::for_markers(crate::vision::rig::marker_keys(std::slice::from_ref(rig)))?;
     let svg = planar_rig_svg(rig, &patterns, margin_mm)?;
     match &args.out {
         Some(path) => {

@@ -12,7 +12,7 @@
 //!
 //! [camera]
 //! source = "images:frames"       # images:<dir> (image files in name order, once) | sim:default
-//!                                # (v4l2:, libcamera:, video: are recognised, not yet supported)
+//!                                # | sim:<scenario.toml> | v4l2:/dev/videoN | libcamera:<index>
 //! intrinsics = "camera.yaml"     # OpenCV FileStorage YAML; required except for sim:, where the
 //!                                # default is the virtual cell's camera
 //! fps = 10.0                     # the frame clock with replay joints (default 10)
@@ -50,7 +50,7 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use super::sections::{
-    self, CameraConfig, JointsConfig, RawBoardRef, RawCamera, RawJoints, RawRobot, RigSet, RigsFrom,
+    self, CameraConfig, JointsConfig, RawBoardRef, RawCamera, RawJoints, RigSet, RigsFrom,
 };
 use super::{ConfigError, ConfigFile};
 use crate::protocol::stillness::{StillnessMachine, StillnessOptions};
@@ -63,7 +63,7 @@ use crate::vision::{CameraModel, Rig};
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawMeasureFile {
-    robot: Option<RawRobot>,
+    robot: Option<crate::robot::RobotTable>,
     camera: Option<RawCamera>,
     rigs: Option<Spanned<String>>,
     /// Inline rigs; parsed from the whole text by `rigs_from_toml_str`.
@@ -90,15 +90,15 @@ pub struct RawProtocol {
 /// or [`MeasureConfig::from_toml_str`].
 #[derive(Debug, Clone)]
 pub struct MeasureConfig {
-    file: ConfigFile,
-    robot: RobotModel,
-    camera: CameraConfig,
-    rigs: RigSet,
-    world_rig: usize,
-    tool_rig: usize,
-    joints: JointsConfig,
-    stillness: StillnessOptions,
-    max_poses: Option<usize>,
+    pub(super) file: ConfigFile,
+    pub(super) robot: RobotModel,
+    pub(super) camera: CameraConfig,
+    pub(super) rigs: RigSet,
+    pub(super) world_rig: usize,
+    pub(super) tool_rig: usize,
+    pub(super) joints: JointsConfig,
+    pub(super) stillness: StillnessOptions,
+    pub(super) max_poses: Option<usize>,
 }
 
 impl MeasureConfig {
@@ -153,33 +153,6 @@ impl MeasureConfig {
             stillness,
             max_poses,
         })
-    }
-
-    /// The measurement a field recalibration records (`cellwatch run`'s robot half): the run
-    /// config's file (for its errors), robot, camera, rigs, joint feed and stillness options;
-    /// no `max_poses` (the path ends the recording).
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn for_recalibration(
-        file: ConfigFile,
-        robot: RobotModel,
-        camera: CameraConfig,
-        rigs: RigSet,
-        world_rig: usize,
-        tool_rig: usize,
-        joints: JointsConfig,
-        stillness: StillnessOptions,
-    ) -> MeasureConfig {
-        MeasureConfig {
-            file,
-            robot,
-            camera,
-            rigs,
-            world_rig,
-            tool_rig,
-            joints,
-            stillness,
-            max_poses: None,
-        }
     }
 
     pub fn path(&self) -> &Path {

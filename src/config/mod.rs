@@ -1,4 +1,4 @@
-//! The config layer: TOML files that set up a job (`cellwatch measure --config`, and the coming
+//! The config layer: TOML files that set up a job (`cellwatch measure --config`,
 //! `cellwatch run --config`), read in two steps. First raw serde sections ([`sections`]'s
 //! `Raw*` types: everything optional, unknown keys refused with their line), then validation
 //! into types that cannot hold a bad value (ripgrep's LowArgs -> HiArgs): a [`MeasureConfig`]
@@ -8,7 +8,7 @@
 //! are shared ([`sections`]): each config kind lists the ones it uses in its raw file struct
 //! and validates them with the same functions, so `run` adds `device_id`, `state_dir`,
 //! `[[component]]` and `[mqtt]` without copying any of them. The `[robot]` section is also what
-//! a session's session.toml holds (`crate::store::session` uses [`sections::RawRobot`]).
+//! a session's session.toml holds (`crate::store::session` and the configs share `crate::robot::RobotTable`).
 //!
 //! Every error names the file, and the line where there is one, the key, and the fix
 //! ([`ConfigError`]).
@@ -18,6 +18,8 @@
 //! check them. Must not touch: sockets, cameras, sessions, the measurement itself.
 
 pub mod measure;
+pub mod monitor;
+pub mod mqtt;
 pub mod robot_cell;
 pub mod run;
 pub mod sections;
@@ -41,18 +43,7 @@ pub enum ConfigError {
     },
 }
 
-/// The line (1-based) of byte `offset` in `text`.
-pub fn line_of(text: &str, offset: usize) -> usize {
-    text.get(..offset)
-        .map_or(1, |before| before.matches('\n').count() + 1)
-}
-
-/// A TOML deserialization error of `text` as `(line, message)`: the line of its span when it
-/// has one, and toml's one-line message (without the quoted source it prints otherwise).
-pub fn toml_error_parts(text: &str, e: &toml::de::Error) -> (Option<usize>, String) {
-    let line = e.span().map(|s| line_of(text, s.start));
-    (line, e.message().trim_end().to_string())
-}
+pub use crate::store::toml_text::{line_of, toml_error_parts};
 
 /// One config file being validated: its path (as shown and as a base for relative paths) and
 /// its text. Builds the errors, so every one names the file.
@@ -150,14 +141,6 @@ impl ConfigFile {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn lines_count_from_one() {
-        assert_eq!(line_of("a\nb\nc", 0), 1);
-        assert_eq!(line_of("a\nb\nc", 2), 2);
-        assert_eq!(line_of("a\nb\nc", 4), 3);
-        assert_eq!(line_of("a", 99), 1);
-    }
 
     #[test]
     fn syntax_errors_name_the_line() {

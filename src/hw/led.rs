@@ -19,16 +19,8 @@
 
 use super::{HwError, Led};
 
-/// What the LED tells a person standing at the cell.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Indication {
-    Running,
-    Alarm,
-    Recalibrating,
-    Fault,
-    RecalibrationSucceeded,
-    RecalibrationFailed,
-}
+/// What the LED tells a person standing at the cell (the appliance core decides which).
+pub use crate::appliance::Indication;
 
 impl Indication {
     /// Every indication, for documentation and tests.

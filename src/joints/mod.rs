@@ -21,7 +21,10 @@ pub mod dashboard;
 pub mod mqtt;
 pub mod replay;
 pub mod rtde;
+pub mod spec;
 pub mod tcp;
+
+pub use spec::{open, JointSourceSpec};
 
 pub use crate::protocol::JointSample;
 
@@ -109,14 +112,8 @@ pub enum JointError {
     },
     #[error("{path}:1: header: {message}")]
     ReplayHeader { path: String, message: String },
-    #[error("{path}:{line}: column '{column}' (column {index}): {message}")]
-    ReplayField {
-        path: String,
-        line: u64,
-        column: String,
-        index: usize,
-        message: String,
-    },
+    #[error(transparent)]
+    ReplayField(crate::store::measurement_log::CsvFieldError),
     #[error("{path}:{line}: {message}")]
     ReplayRow {
         path: String,

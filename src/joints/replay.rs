@@ -20,6 +20,7 @@ use std::time::Duration;
 
 use super::{JointError, JointSample, JointSource, NextSample};
 use crate::limits::{self, compact};
+use crate::store::measurement_log::CsvFieldError;
 
 /// A recording being replayed.
 #[derive(Debug, Clone)]
@@ -113,12 +114,8 @@ impl ReplaySource {
                     ),
                 });
             }
-            let field_err = |index: usize, message: String| JointError::ReplayField {
-                path: path.to_string(),
-                line,
-                column: names[index].clone(),
-                index: index + 1,
-                message,
+            let field_err = |index: usize, message: String| {
+                JointError::ReplayField(CsvFieldError::new(path, line, &names, index, message))
             };
             let mut values = Vec::with_capacity(rec.len());
             for (i, field) in rec.iter().enumerate() {

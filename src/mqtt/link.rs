@@ -109,24 +109,8 @@ pub struct LinkOptions {
     pub queue: usize,
 }
 
-/// What the link reports.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum LinkEvent {
-    /// Connected (again): subscriptions and retained states must be renewed.
-    Connected,
-    /// A connection attempt failed or the connection was lost; the link retries by itself.
-    Disconnected { reason: String },
-    /// A publish left, in submission order, with its packet id (0 for QoS 0).
-    Sent { packet_id: u16 },
-    /// The broker acknowledged the QoS 1 publish with this packet id.
-    Acked { packet_id: u16 },
-    /// A message arrived on a subscription.
-    Message {
-        topic: String,
-        payload: Vec<u8>,
-        retained: bool,
-    },
-}
+/// What the link reports: the appliance core's vocabulary, so it hands events on as they are.
+pub use crate::appliance::LinkEvent;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
@@ -138,10 +122,10 @@ pub enum LinkError {
     Stopped { url: String },
 }
 
-/// A running link (see the module docs).
-/// Largest MQTT packet sent or received, bytes (the embedded broker takes up to 1 MiB).
+/// Largest MQTT packet sent or received, bytes (mosquitto's default limit is 256 MiB).
 pub const MAX_PACKET_BYTES: usize = 256 * 1024;
 
+/// A running link (see the module docs).
 pub struct MqttLink {
     client: Client,
     events: Receiver<LinkEvent>,

@@ -7,10 +7,8 @@
 //! appliance's topics live in `publish/`), files, the measurement.
 //!
 //! `link` is the appliance's publishing connection (background event loop, last will, TLS,
-//! reconnect with backoff, acknowledgements reported). `embedded_broker` is the demo's broker
-//! (rumqttd on loopback), the one importer of rumqttd.
+//! reconnect with backoff, acknowledgements reported).
 
-pub mod embedded_broker;
 pub mod link;
 
 use std::collections::VecDeque;

@@ -290,7 +290,7 @@ impl VirtualCell {
                 dof: self.robot.dof(),
             },
         )?;
-        let patterns = MarkerPatterns::for_rigs(&rigs)?;
+        let patterns = MarkerPatterns::for_markers(crate::vision::rig::marker_keys(&rigs))?;
         let several = self.cameras.len() > 1;
         for (pose, q) in path.iter().enumerate() {
             let world_from_tool = self.world_from_tool(q);

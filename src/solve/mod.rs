@@ -99,6 +99,37 @@ pub fn observations(robot: &RobotModel, measurements: &[Measurement]) -> Vec<Obs
         .collect()
 }
 
+/// Refuses a solve of `unknowns` from `rows` equations a measurement that has fewer
+/// equations than unknowns, or fewer than `min_stops` distinct robot stops (a stop seen twice
+/// adds equations but no information about the joints).
+pub(crate) fn check_determined(
+    model: &'static str,
+    observations: &[Observation],
+    rows: usize,
+    unknowns: usize,
+    min_stops: usize,
+) -> Result<(), SolveError> {
+    let equations = rows * observations.len();
+    if equations < unknowns {
+        return Err(SolveError::TooFewMeasurements {
+            model,
+            given: observations.len(),
+            equations,
+            unknowns,
+        });
+    }
+    let stops = distinct_stops(observations);
+    if stops < min_stops {
+        return Err(SolveError::TooFewStops {
+            model,
+            measurements: observations.len(),
+            stops,
+            needed: min_stops,
+        });
+    }
+    Ok(())
+}
+
 /// Number of distinct robot stops among the observations.
 pub fn distinct_stops(observations: &[Observation]) -> usize {
     let mut stops: Vec<i64> = observations.iter().map(|o| o.stop).collect();

@@ -9,8 +9,8 @@ use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector3};
 
 use super::stats::{self, Covariance, Redundancy};
 use super::{
-    distinct_stops, measurement_spread_mm, residual_scale_finding, ModelKind, Observation,
-    Parameter, Solution, SolveError, Termination,
+    check_determined, distinct_stops, measurement_spread_mm, residual_scale_finding, ModelKind,
+    Observation, Parameter, Solution, SolveError, Termination,
 };
 
 /// Parameter order of the published vector: column-major base matrix.
@@ -98,23 +98,9 @@ fn linearise(
 /// Runs the published identification.
 pub fn solve(observations: &[Observation], options: &PaperOptions) -> Result<Solution, SolveError> {
     let n = observations.len();
-    if 3 * n < 15 {
-        return Err(SolveError::TooFewMeasurements {
-            model: "paper",
-            given: n,
-            equations: 3 * n,
-            unknowns: 15,
-        });
-    }
+    // 15 unknowns, 3 equations a measurement: at least 5 distinct stops.
+    check_determined("paper", observations, 3, 15, 5)?;
     let stops = distinct_stops(observations);
-    if 3 * stops < 15 {
-        return Err(SolveError::TooFewStops {
-            model: "paper",
-            measurements: n,
-            stops,
-            needed: 5,
-        });
-    }
     let mut x = DVector::from_column_slice(&options.initial);
     let mut jac = DMatrix::zeros(3 * n, 15);
     let mut dy = DVector::zeros(3 * n);

@@ -21,8 +21,8 @@ use super::initial::{initial_guess, InitialGuess};
 use super::lm::{self, LmOptions};
 use super::stats::{self, Covariance, Redundancy};
 use super::{
-    distinct_stops, measurement_spread_mm, residual_scale_finding, ModelKind, Observation,
-    Parameter, RobustLoss, Solution, SolveError, Termination,
+    check_determined, distinct_stops, measurement_spread_mm, residual_scale_finding, ModelKind,
+    Observation, Parameter, RobustLoss, Solution, SolveError, Termination,
 };
 use crate::geometry::{
     exp_so3, left_jacobian_inverse_so3, log_so3, nearest_rotation, pose_from_parts, skew, SplitPose,
@@ -346,25 +346,13 @@ pub fn solve(observations: &[Observation], options: &RigidOptions) -> Result<Sol
         scale: options.fit_scale,
     };
     let (unknowns, rows) = (layout.len(), layout.rows_per_measurement());
-    let equations = rows * observations.len();
-    if equations < unknowns {
-        return Err(SolveError::TooFewMeasurements {
-            model: "rigid",
-            given: observations.len(),
-            equations,
-            unknowns,
-        });
-    }
-    let stops = distinct_stops(observations);
-    let needed = MIN_STOPS.max(unknowns.div_ceil(rows));
-    if stops < needed {
-        return Err(SolveError::TooFewStops {
-            model: "rigid",
-            measurements: observations.len(),
-            stops,
-            needed,
-        });
-    }
+    check_determined(
+        "rigid",
+        observations,
+        rows,
+        unknowns,
+        MIN_STOPS.max(unknowns.div_ceil(rows)),
+    )?;
     let guess = match &options.initial {
         Some(g) => g.clone(),
         None => initial_guess(observations)?,

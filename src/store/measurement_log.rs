@@ -39,14 +39,8 @@ pub enum LogError {
     Empty { path: String },
     #[error("{path}:1: unrecognised header: {message}")]
     Header { path: String, message: String },
-    #[error("{path}:{line}: column '{column}' (column {index}): {message}")]
-    Field {
-        path: String,
-        line: u64,
-        column: String,
-        index: usize,
-        message: String,
-    },
+    #[error(transparent)]
+    Field(CsvFieldError),
     #[error("{path}:{line}: {message}")]
     Row {
         path: String,
@@ -55,6 +49,31 @@ pub enum LogError {
     },
     #[error("{path}: {message}")]
     Content { path: String, message: String },
+}
+
+/// A bad value in one field of a CSV file with a header (a measurement log, a joint replay):
+/// the file, its line, the column by name and by number (from 1), and what is wrong.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{path}:{line}: column '{column}' (column {index}): {message}")]
+pub struct CsvFieldError {
+    pub path: String,
+    pub line: u64,
+    pub column: String,
+    pub index: usize,
+    pub message: String,
+}
+
+impl CsvFieldError {
+    /// The error of field `index` (from 0) of `line`, under the header's names.
+    pub fn new(path: &str, line: u64, header: &[String], index: usize, message: String) -> Self {
+        CsvFieldError {
+            path: path.to_string(),
+            line,
+            column: header[index].clone(),
+            index: index + 1,
+            message,
+        }
+    }
 }
 
 /// Which of the two layouts a log was written in.
@@ -406,12 +425,8 @@ impl Columns {
         line: u64,
         path: &str,
     ) -> Result<Measurement, LogError> {
-        let field_error = |index: usize, message: String| LogError::Field {
-            path: path.into(),
-            line,
-            column: header[index].clone(),
-            index: index + 1,
-            message,
+        let field_error = |index: usize, message: String| {
+            LogError::Field(CsvFieldError::new(path, line, header, index, message))
         };
         let number = |index: usize| -> Result<f64, LogError> {
             let field_error = |message: String| field_error(index, message);

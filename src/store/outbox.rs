@@ -5,19 +5,16 @@
 //! at start is sent again, oldest first, with its original id, so a consumer can drop a
 //! duplicate by id.
 //!
-//! Sequence numbers only grow: the last one issued is kept in `DIR/seq`, so ids stay unique
-//! across restarts even when the outbox was empty. The outbox is bounded
-//! ([`Outbox::capacity`]): when the broker is gone for so long that it fills, the oldest
-//! messages are dropped and counted, rather than filling the disk.
+//! Sequence numbers only grow: the appliance core issues them, and the last one stored is kept
+//! in `DIR/seq`, so ids stay unique across restarts even when the outbox was empty. How many
+//! messages it holds at most is the core's decision (it removes the oldest of a full one).
 //!
-//! Must not touch: MQTT itself (the `mqtt` room sends and reports acknowledgements).
+//! Must not touch: MQTT itself (the `mqtt` room sends and reports acknowledgements), which
+//! message to drop.
 
 use std::path::{Path, PathBuf};
 
 use super::atomic_file::{sync_dir, write_atomically};
-
-/// Default bound on queued messages (an event is a few hundred bytes: a few MB at most).
-pub const DEFAULT_CAPACITY: usize = 10_000;
 
 #[derive(Debug, thiserror::Error)]
 pub enum OutboxError {
@@ -40,8 +37,6 @@ pub struct Queued {
 pub struct Outbox {
     dir: PathBuf,
     last_seq: u64,
-    capacity: usize,
-    dropped: u64,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutboxError + '_ {
@@ -53,13 +48,11 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutboxError + '_ {
 
 impl Outbox {
     /// Opens (creating) the outbox in `dir`.
-    pub fn open(dir: &Path, capacity: usize) -> Result<Outbox, OutboxError> {
+    pub fn open(dir: &Path) -> Result<Outbox, OutboxError> {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let mut outbox = Outbox {
             dir: dir.to_path_buf(),
             last_seq: 0,
-            capacity: capacity.max(1),
-            dropped: 0,
         };
         let stored = std::fs::read_to_string(dir.join("seq"))
             .ok()
@@ -70,13 +63,9 @@ impl Outbox {
         Ok(outbox)
     }
 
-    pub fn capacity(&self) -> usize {
-        self.capacity
-    }
-
-    /// Messages dropped because the outbox was full, since it was opened.
-    pub fn dropped(&self) -> u64 {
-        self.dropped
+    /// The last sequence number stored (0 for a new outbox).
+    pub fn last_seq(&self) -> u64 {
+        self.last_seq
     }
 
     fn path_of(&self, seq: u64) -> PathBuf {
@@ -96,24 +85,14 @@ impl Outbox {
         Ok(seqs)
     }
 
-    /// Issues the next sequence number (persisted before it is returned, so it is never
-    /// issued twice).
-    pub fn next_seq(&mut self) -> Result<u64, OutboxError> {
-        let seq = self.last_seq + 1;
-        let path = self.dir.join("seq");
-        write_atomically(&path, seq.to_string().as_bytes()).map_err(io(&path))?;
-        self.last_seq = seq;
-        Ok(seq)
-    }
-
-    /// Queues a message under `seq` (from [`Outbox::next_seq`]); durable when this returns.
+    /// Queues a message under `seq` (the core's number, larger than any stored before);
+    /// durable when this returns: the number first (so it is never issued again, even once the
+    /// message is acknowledged and removed), then the message.
     pub fn push(&mut self, seq: u64, topic: &str, payload: &[u8]) -> Result<(), OutboxError> {
-        let seqs = self.sequence_numbers()?;
-        if seqs.len() >= self.capacity {
-            for old in &seqs[..=seqs.len() - self.capacity] {
-                let _ = std::fs::remove_file(self.path_of(*old));
-                self.dropped += 1;
-            }
+        if seq > self.last_seq {
+            let path = self.dir.join("seq");
+            write_atomically(&path, seq.to_string().as_bytes()).map_err(io(&path))?;
+            self.last_seq = seq;
         }
         // The file: the topic on the first line, then the payload bytes as they are.
         let mut bytes = Vec::with_capacity(topic.len() + 1 + payload.len());
@@ -179,11 +158,10 @@ mod tests {
     #[test]
     fn queued_messages_survive_a_reopen_until_acknowledged() {
         let dir = scratch("reopen");
-        let mut o = Outbox::open(&dir, 100).unwrap();
-        for i in 0..3 {
-            let seq = o.next_seq().unwrap();
+        let mut o = Outbox::open(&dir).unwrap();
+        for i in 0..3u64 {
             o.push(
-                seq,
+                i + 1,
                 "cellwatch/a/events",
                 format!("{{\"n\":{i}}}").as_bytes(),
             )
@@ -191,29 +169,17 @@ mod tests {
         }
         o.ack(2).unwrap();
         drop(o);
-        let mut o = Outbox::open(&dir, 100).unwrap();
+        let mut o = Outbox::open(&dir).unwrap();
         let p = o.pending().unwrap();
         assert_eq!(p.iter().map(|q| q.seq).collect::<Vec<_>>(), vec![1, 3]);
         assert_eq!(p[1].payload, b"{\"n\":2}");
         assert_eq!(p[0].topic, "cellwatch/a/events");
-        // Numbers keep growing after a reopen, even once everything is acknowledged.
+        // The last number stays known after a reopen, even once everything is acknowledged.
         o.ack(1).unwrap();
         o.ack(3).unwrap();
         drop(o);
-        let mut o = Outbox::open(&dir, 100).unwrap();
-        assert_eq!(o.next_seq().unwrap(), 4);
-    }
-
-    #[test]
-    fn a_full_outbox_drops_its_oldest_messages() {
-        let dir = scratch("full");
-        let mut o = Outbox::open(&dir, 3).unwrap();
-        for _ in 0..5 {
-            let seq = o.next_seq().unwrap();
-            o.push(seq, "t", b"x").unwrap();
-        }
-        let p = o.pending().unwrap();
-        assert_eq!(p.iter().map(|q| q.seq).collect::<Vec<_>>(), vec![3, 4, 5]);
-        assert_eq!(o.dropped(), 2);
+        let o = Outbox::open(&dir).unwrap();
+        assert_eq!(o.last_seq(), 3);
+        assert!(o.is_empty().unwrap());
     }
 }

@@ -21,10 +21,9 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::config::sections::{robot_model, RawRobot};
-use crate::config::{line_of, toml_error_parts};
+use super::toml_text::{line_of, toml_error_parts};
 use crate::limits;
-use crate::robot::{RobotError, RobotModel};
+use crate::robot::{RobotError, RobotModel, RobotTable};
 use crate::vision::rig::{rigs_from_toml_str, rigs_to_toml};
 use crate::vision::{CameraModel, Rig, VisionError};
 
@@ -91,7 +90,7 @@ pub struct Session {
 
 #[derive(Deserialize)]
 struct RawSession {
-    robot: Option<RawRobot>,
+    robot: Option<RobotTable>,
     camera: Option<toml::Value>,
     world: Option<RawRigRef>,
     tool: Option<RawRigRef>,
@@ -157,7 +156,7 @@ impl Session {
         let robot_table = raw.robot.ok_or_else(|| {
             invalid("missing [robot] table (model = \"ur3\" or mdh = [...])".into())
         })?;
-        let robot = robot_model(&robot_table).map_err(|p| {
+        let robot = RobotModel::from_table(&robot_table).map_err(|p| {
             let message = format!("{}: {}", p.key, p.message);
             match p.at {
                 Some(at) => SessionError::Line {
@@ -201,7 +200,7 @@ impl Session {
                 return Err(invalid(format!("two cameras are named '{name}'")));
             }
             let intrinsics_file = PathBuf::from(&c.intrinsics);
-            let model = CameraModel::from_yaml_file(&dir.join(&intrinsics_file))?;
+            let model = super::camera_file::read(&dir.join(&intrinsics_file))?;
             cameras.push(SessionCamera {
                 name,
                 intrinsics_file,
@@ -264,13 +263,7 @@ fn read_poses(
     cameras: &[SessionCamera],
     dof: usize,
 ) -> Result<Vec<SessionFrame>, SessionError> {
-    let path = dir.join(POSES_FILE);
-    let shown = path.display().to_string();
-    let bytes =
-        crate::store::read_file::read_bytes(&path).map_err(|source| SessionError::Read {
-            path: shown.clone(),
-            source,
-        })?;
+    let (_, shown, bytes) = read_poses_file(dir)?;
     let line_err = |line: u64, message: String| SessionError::Line {
         path: shown.clone(),
         line,
@@ -528,7 +521,7 @@ pub fn create(dir: &Path, header: &SessionHeader) -> Result<(), SessionError> {
         } else {
             "camera.yaml".to_string()
         };
-        camera.write_yaml_file(&dir.join(&file))?;
+        super::camera_file::write(&dir.join(&file), camera)?;
         if several {
             toml.push_str(&format!(
                 "\n[[camera]]\nname = \"{name}\"\nintrinsics = \"{file}\"\n"
@@ -598,9 +591,8 @@ pub fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), SessionError
     })
 }
 
-/// Drops a torn last line of poses.csv (one without its newline, from a crash in mid-write),
-/// so an interrupted measurement can continue the session. Returns whether it changed the file.
-pub fn repair_torn_tail(dir: &Path) -> Result<bool, SessionError> {
+/// poses.csv of the session in `dir`: its path, the path as shown, and its bytes.
+fn read_poses_file(dir: &Path) -> Result<(std::path::PathBuf, String, Vec<u8>), SessionError> {
     let path = dir.join(POSES_FILE);
     let shown = path.display().to_string();
     let bytes =
@@ -608,6 +600,13 @@ pub fn repair_torn_tail(dir: &Path) -> Result<bool, SessionError> {
             path: shown.clone(),
             source,
         })?;
+    Ok((path, shown, bytes))
+}
+
+/// Drops a torn last line of poses.csv (one without its newline, from a crash in mid-write),
+/// so an interrupted measurement can continue the session. Returns whether it changed the file.
+pub fn repair_torn_tail(dir: &Path) -> Result<bool, SessionError> {
+    let (path, _, bytes) = read_poses_file(dir)?;
     if bytes.is_empty() || bytes.ends_with(b"\n") {
         return Ok(false);
     }

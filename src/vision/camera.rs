@@ -5,7 +5,7 @@
 //! are the only IO.
 #![allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > 0.0)` is meant: it also rejects NaN.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::{Matrix3, Point2, Vector3};
 
@@ -115,6 +115,21 @@ impl Distortion {
         self.coefficients[12] != 0.0 || self.coefficients[13] != 0.0
     }
 
+    /// The distortion (without tilt) at the normalised point (x, y) and the inverse of its
+    /// numerical 2x2 Jacobian, row-major; `None` where the Jacobian is singular.
+    fn distorted_and_inverse_jacobian(&self, x: f64, y: f64) -> Option<((f64, f64), [f64; 4])> {
+        const H: f64 = 1e-7;
+        let (fx, fy) = self.distort_no_tilt(x, y);
+        let (ax, ay) = self.distort_no_tilt(x + H, y);
+        let (bx, by) = self.distort_no_tilt(x, y + H);
+        let (j11, j21, j12, j22) = ((ax - fx) / H, (ay - fy) / H, (bx - fx) / H, (by - fy) / H);
+        let det = j11 * j22 - j12 * j21;
+        if !det.is_finite() || det.abs() < 1e-12 {
+            return None;
+        }
+        Some(((fx, fy), [j22 / det, -j12 / det, -j21 / det, j11 / det]))
+    }
+
     /// Newton inverse of the non-tilt part started from `guess`, also returning the inverse
     /// Jacobian d(ideal)/d(distorted) (row-major 2x2) at the solution. For the renderer, whose
     /// neighbouring samples give a guess within 1e-3, so one or two steps suffice.
@@ -125,17 +140,8 @@ impl Distortion {
         guess: (f64, f64),
     ) -> Option<((f64, f64), [f64; 4])> {
         let (mut x, mut y) = guess;
-        const H: f64 = 1e-7;
         for _ in 0..30 {
-            let (fx, fy) = self.distort_no_tilt(x, y);
-            let (ax, ay) = self.distort_no_tilt(x + H, y);
-            let (bx, by) = self.distort_no_tilt(x, y + H);
-            let (j11, j21, j12, j22) = ((ax - fx) / H, (ay - fy) / H, (bx - fx) / H, (by - fy) / H);
-            let det = j11 * j22 - j12 * j21;
-            if !det.is_finite() || det.abs() < 1e-12 {
-                return None;
-            }
-            let inv = [j22 / det, -j12 / det, -j21 / det, j11 / det];
+            let ((fx, fy), inv) = self.distorted_and_inverse_jacobian(x, y)?;
             let (ex, ey) = (fx - xd, fy - yd);
             if ex.abs() < 1e-13 && ey.abs() < 1e-13 {
                 return Some(((x, y), inv));
@@ -168,24 +174,14 @@ impl Distortion {
             return Some((tx, ty));
         }
         let (mut x, mut y) = (tx, ty);
-        const H: f64 = 1e-7;
         for _ in 0..30 {
-            let (fx, fy) = self.distort_no_tilt(x, y);
+            let ((fx, fy), inv) = self.distorted_and_inverse_jacobian(x, y)?;
             let (ex, ey) = (fx - tx, fy - ty);
             if ex.abs() < 1e-13 && ey.abs() < 1e-13 {
                 return Some((x, y));
             }
-            let (ax, ay) = self.distort_no_tilt(x + H, y);
-            let (bx, by) = self.distort_no_tilt(x, y + H);
-            let (j11, j21, j12, j22) = ((ax - fx) / H, (ay - fy) / H, (bx - fx) / H, (by - fy) / H);
-            let det = j11 * j22 - j12 * j21;
-            if !det.is_finite() || det.abs() < 1e-12 {
-                return None;
-            }
-            let dx = (j22 * ex - j12 * ey) / det;
-            let dy = (-j21 * ex + j11 * ey) / det;
-            x -= dx;
-            y -= dy;
+            x -= inv[0] * ex + inv[1] * ey;
+            y -= inv[2] * ex + inv[3] * ey;
             if !x.is_finite() || !y.is_finite() {
                 return None;
             }
@@ -285,15 +281,6 @@ impl CameraModel {
         let yd = (v_px - self.cy_px) / self.fy_px;
         let (x, y) = self.distortion.undistort(xd, yd)?;
         Some(Vector3::new(x, y, 1.0))
-    }
-
-    /// Reads an OpenCV FileStorage YAML camera file.
-    pub fn from_yaml_file(path: &Path) -> Result<Self, VisionError> {
-        let text = crate::store::read_file::read_text(path).map_err(|source| VisionError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_yaml_str(&text, path)
     }
 
     /// Parses the text of an OpenCV FileStorage YAML camera file; `path` only names the file
@@ -398,14 +385,6 @@ impl CameraModel {
             d.len(),
             join(d)
         )
-    }
-
-    /// Writes [`CameraModel::to_yaml_string`] to a file.
-    pub fn write_yaml_file(&self, path: &Path) -> Result<(), VisionError> {
-        std::fs::write(path, self.to_yaml_string()).map_err(|source| VisionError::Io {
-            path: PathBuf::from(path),
-            source,
-        })
     }
 }
 

@@ -32,7 +32,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > 0.0)` is meant: it also rejects NaN.
 
 use super::camera::CameraModel;
-use super::detect::GreyImage;
+use super::image::GreyImage;
 
 /// Edge points of one side: at most 64 (see `edge_points`), kept on the stack.
 type EdgePoints = heapless::Vec<[f64; 2], 64>;

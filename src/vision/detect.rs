@@ -9,7 +9,7 @@ use opencv::prelude::DetectorParametersTrait;
 use super::camera::CameraModel;
 use super::corners::refine_corners;
 use super::dictionary::DictionaryKind;
-pub use super::image::GreyImage;
+use super::image::GreyImage;
 use super::rig::Rig;
 use super::VisionError;
 
@@ -61,9 +61,34 @@ pub struct Detector {
     params: Ptr<opencv::aruco::DetectorParameters>,
     refinement: CornerRefinement,
     camera: Option<CameraModel>,
+    scratch: DetectBuffers,
+}
+
+/// OpenCV's output buffers of `detectMarkers`, reused from frame to frame.
+struct DetectBuffers {
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
     rejected: Vector<Vector<Point2f>>,
+}
+
+impl DetectBuffers {
+    /// OpenCV's `detectMarkers` of one dictionary into these buffers.
+    fn detect(
+        &mut self,
+        mat: &impl opencv::core::ToInputArray,
+        dict: &Ptr<opencv::aruco::Dictionary>,
+        params: &Ptr<opencv::aruco::DetectorParameters>,
+    ) -> Result<(), VisionError> {
+        opencv::aruco::detect_markers(
+            mat,
+            dict,
+            &mut self.corners,
+            &mut self.ids,
+            params,
+            &mut self.rejected,
+        )
+        .map_err(|e| VisionError::opencv("detectMarkers", e))
+    }
 }
 
 impl Detector {
@@ -83,9 +108,11 @@ impl Detector {
             params,
             refinement: CornerRefinement::EdgeLines,
             camera: None,
-            corners: Vector::new(),
-            ids: Vector::new(),
-            rejected: Vector::new(),
+            scratch: DetectBuffers {
+                corners: Vector::new(),
+                ids: Vector::new(),
+                rejected: Vector::new(),
+            },
         })
     }
 
@@ -115,16 +142,8 @@ impl Detector {
         let mat = image.as_mat()?;
         let mut n = 0;
         for (_, dict) in &self.dictionaries {
-            opencv::aruco::detect_markers(
-                &mat,
-                dict,
-                &mut self.corners,
-                &mut self.ids,
-                &self.params,
-                &mut self.rejected,
-            )
-            .map_err(|e| VisionError::opencv("detectMarkers", e))?;
-            n += self.ids.len();
+            self.scratch.detect(&mat, dict, &self.params)?;
+            n += self.scratch.ids.len();
         }
         Ok(n)
     }
@@ -147,17 +166,10 @@ impl Detector {
         out.dropped = 0;
         let mat = image.as_mat()?;
         for (kind, dict) in &self.dictionaries {
-            opencv::aruco::detect_markers(
-                &mat,
-                dict,
-                &mut self.corners,
-                &mut self.ids,
-                &self.params,
-                &mut self.rejected,
-            )
-            .map_err(|e| VisionError::opencv("detectMarkers", e))?;
-            for (k, id) in self.ids.iter().enumerate() {
+            self.scratch.detect(&mat, dict, &self.params)?;
+            for (k, id) in self.scratch.ids.iter().enumerate() {
                 let quad = self
+                    .scratch
                     .corners
                     .get(k)
                     .map_err(|e| VisionError::opencv("detectMarkers", e))?;

@@ -7,7 +7,6 @@ use std::collections::HashMap;
 
 use opencv::core::{Mat, MatTraitConst};
 
-use super::rig::Rig;
 use super::VisionError;
 
 /// One of OpenCV's predefined dictionaries.
@@ -137,15 +136,16 @@ pub struct MarkerPatterns {
 }
 
 impl MarkerPatterns {
-    /// Reads the patterns of every marker of the rigs from OpenCV.
-    pub fn for_rigs(rigs: &[Rig]) -> Result<Self, VisionError> {
+    /// Reads the patterns of the given markers (dictionary, id) from OpenCV, each once; a rig
+    /// set's markers are [`crate::vision::rig::marker_keys`].
+    pub fn for_markers(
+        markers: impl IntoIterator<Item = (DictionaryKind, u32)>,
+    ) -> Result<Self, VisionError> {
         let mut p = MarkerPatterns::default();
-        for rig in rigs {
-            for m in &rig.markers {
-                let key = (rig.dictionary.opencv_id, m.id);
-                if let std::collections::hash_map::Entry::Vacant(e) = p.patterns.entry(key) {
-                    e.insert(MarkerPattern::from_opencv(rig.dictionary, m.id)?);
-                }
+        for (dictionary, id) in markers {
+            let key = (dictionary.opencv_id, id);
+            if let std::collections::hash_map::Entry::Vacant(e) = p.patterns.entry(key) {
+                e.insert(MarkerPattern::from_opencv(dictionary, id)?);
             }
         }
         Ok(p)

@@ -7,8 +7,10 @@
 //! poses, corner identities), the pure-Rust synthetic renderer (`render`) and the printable SVG
 //! of a planar rig (`svg`).
 //!
-//! This is the only module that imports `opencv` (in `dictionary`, `detect`, `pose` and
-//! `pipeline`); the camera model, rigs, corner refinement and renderer are pure Rust. Lengths are millimetres,
+//! This is the only module that imports `opencv` (which of its files do is the one list
+//! `ONE_ROOM` in `tests/it/layers.rs`, checked against the tree); the camera model, rigs,
+//! corner refinement and renderer are pure Rust, and the pipeline reaches OpenCV only through
+//! `detect` and `pose`. Lengths are millimetres,
 //! image coordinates pixels with OpenCV's pixel-centre convention (the centre of pixel (0, 0)
 //! is at (0.0, 0.0)); transforms are `a_from_b` (`crate::geometry::Pose`).
 

@@ -176,7 +176,7 @@ impl FramePipeline {
             estimator: PoseEstimator::new(&camera, options)?,
             detections: Detections::default(),
             observation: FrameObservation::default(),
-            patterns: MarkerPatterns::for_rigs(rigs)?,
+            patterns: MarkerPatterns::for_markers(super::rig::marker_keys(rigs))?,
             tracked: heapless::Vec::new(),
             since_full: 0,
             tracking: TrackingOptions::default(),
@@ -449,7 +449,7 @@ mod tests {
         poses: &[crate::geometry::Pose],
         options: &RenderOptions,
     ) -> GreyImage {
-        let patterns = MarkerPatterns::for_rigs(rigs).unwrap();
+        let patterns = MarkerPatterns::for_markers(crate::vision::rig::marker_keys(rigs)).unwrap();
         let items: Vec<RigInScene> = rigs
             .iter()
             .zip(poses)

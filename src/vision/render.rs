@@ -20,8 +20,8 @@
 use nalgebra::{Point3, Vector3};
 
 use super::camera::CameraModel;
-use super::detect::GreyImage;
 use super::dictionary::{MarkerPattern, MarkerPatterns};
+use super::image::GreyImage;
 use super::rig::Rig;
 use super::VisionError;
 use crate::geometry::Pose;

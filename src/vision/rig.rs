@@ -353,16 +353,6 @@ struct RawMarker {
     corners_mm: Vec<Vec<f64>>,
 }
 
-/// Reads the `[[board]]` tables of a TOML file (a rigs file or session.toml; other tables are
-/// ignored).
-pub fn load_rigs_file(path: &Path) -> Result<Vec<Rig>, VisionError> {
-    let text = crate::store::read_file::read_text(path).map_err(|source| VisionError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    rigs_from_toml_str(&text, path)
-}
-
 /// Parses and validates the `[[board]]` tables of a TOML text; `path` names it in errors.
 pub fn rigs_from_toml_str(text: &str, path: &Path) -> Result<Vec<Rig>, VisionError> {
     let err = |message: String| VisionError::RigFile {
@@ -473,4 +463,10 @@ fn round_mm(v: f64) -> f64 {
     } else {
         r
     }
+}
+
+/// Every marker of a rig set as (dictionary, id), for [`crate::vision::MarkerPatterns::for_markers`].
+pub fn marker_keys(rigs: &[Rig]) -> impl Iterator<Item = (DictionaryKind, u32)> + '_ {
+    rigs.iter()
+        .flat_map(|rig| rig.markers.iter().map(move |m| (rig.dictionary, m.id)))
 }

@@ -1,18 +1,19 @@
-//! The appliance core against a real mosquitto, with mosquitto_sub as the independent client:
-//! a moved component is one event and a retained `moved` state; the events of a broker outage
-//! arrive afterwards, none lost, also across a restart of the appliance; retained states come
-//! back after a reconnect; commands are answered, and refused when malformed, retained,
-//! disabled, or not signed with the right key.
+//! The appliance (its core and shell) against a real mosquitto, with mosquitto_sub as the
+//! independent client, and against its real state directory: a moved component is one event
+//! and a retained `moved` state; the events of a broker outage arrive afterwards, none lost,
+//! also across a restart of the appliance; signed commands over the broker; the calibration in
+//! force survives a restart and a torn version; the button and LED. Every decision is also
+//! unit-tested without a broker (`src/appliance/tests/`); these hold the shell's IO.
 
-use std::path::Path;
 use std::time::{Duration, Instant};
 
-use cellwatch::app::appliance::{Appliance, ApplianceOptions};
+use cellwatch::app::appliance::Appliance;
+use cellwatch::appliance::{ApplianceOptions, Now, DEFAULT_OUTBOX_CAPACITY};
+use cellwatch::calibrate::record::CalibrationRecord;
 use cellwatch::geometry::Pose;
 use cellwatch::monitor::{ComponentSpec, MonitorOptions, View};
 use cellwatch::mqtt::link::{BrokerUrl, LinkOptions, MqttLink};
 use cellwatch::publish::requests::CommandAuth;
-use cellwatch::store::calibration::CalibrationRecord;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use crate::broker::{Broker, Received, Subscriber};
@@ -60,7 +61,7 @@ impl Cell {
     }
 }
 
-fn options(state_dir: &Path, commands: bool) -> ApplianceOptions {
+fn options(commands: bool) -> ApplianceOptions {
     ApplianceOptions {
         device_id: "cell-a".into(),
         prefix: "cellwatch".into(),
@@ -77,9 +78,9 @@ fn options(state_dir: &Path, commands: bool) -> ApplianceOptions {
         discovery_prefix: Some("homeassistant".into()),
         config_hash: "0".repeat(64),
         state_interval_s: 10.0,
-        state_dir: state_dir.to_path_buf(),
         robot_watch: None,
         recalibration: Default::default(),
+        outbox_capacity: DEFAULT_OUTBOX_CAPACITY,
     }
 }
 
@@ -108,25 +109,28 @@ fn run(
         let t = n as f64 / FPS;
         change(t, cell);
         let (world, comps) = cell.view();
-        app.on_frame(
-            t,
-            1_765_630_000.0 + t,
-            &View {
-                camera_from_world: world,
-                camera_from_component: &comps,
-            },
-        )
-        .unwrap();
-        app.service_link(Duration::from_millis(2), t, 1_765_630_000.0 + t)
-            .unwrap();
+        let view = View {
+            camera_from_world: world,
+            camera_from_component: &comps,
+        };
+        app.step(|core| core.on_frame(at(t), &view)).unwrap();
+        app.service_link(Duration::from_millis(2), at(t)).unwrap();
+    }
+}
+
+/// The clocks at `t` s into a test.
+fn at(t: f64) -> Now {
+    Now {
+        monitor_s: t,
+        unix_s: 1_765_630_000.0 + t,
     }
 }
 
 fn wait_connected(app: &mut Appliance) {
     let deadline = Instant::now() + Duration::from_secs(20);
-    while !app.is_connected() {
+    while !app.core().is_connected() {
         assert!(Instant::now() < deadline, "the appliance did not connect");
-        app.service_link(Duration::from_millis(50), 0.0, 1_765_630_000.0)
+        app.service_link(Duration::from_millis(50), at(0.0))
             .unwrap();
     }
 }
@@ -145,7 +149,8 @@ fn a_moved_component_is_one_event_and_a_retained_moved_state() {
     let state = scratch_dir("appliance_moved_state");
     let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
     let mut app = Appliance::open(
-        options(&state, false),
+        &state,
+        options(false),
         Some(link(&broker.url(), "cw-app-moved")),
         None,
     )
@@ -160,9 +165,7 @@ fn a_moved_component_is_one_event_and_a_retained_moved_state() {
             c.world_from_component[0] = pose(3.0, 0.0, 0.0) * c.world_from_component[0];
         }
     });
-    assert!(app
-        .flush(Duration::from_secs(10), 10.0, 1_765_630_010.0)
-        .unwrap());
+    assert!(app.flush(Duration::from_secs(10), at(10.0)).unwrap());
     let moved = sub
         .wait_for(
             |r| r.topic == "cellwatch/cell-a/events" && r.payload.contains("\"moved\""),
@@ -214,7 +217,7 @@ fn a_moved_component_is_one_event_and_a_retained_moved_state() {
             Duration::from_secs(5)
         )
         .is_some());
-    app.shutdown();
+    app.shutdown(at(20.0));
     assert!(sub
         .wait_for(
             |r: &Received| r.topic == "cellwatch/cell-a/available" && r.payload == "offline",
@@ -229,7 +232,8 @@ fn events_of_a_broker_outage_arrive_afterwards_also_across_a_restart() {
     let state = scratch_dir("appliance_outage_state");
     let sub = Subscriber::start(broker.port, "cellwatch/cell-a/events");
     let mut app = Appliance::open(
-        options(&state, false),
+        &state,
+        options(false),
         Some(link(&broker.url(), "cw-app-outage")),
         None,
     )
@@ -237,9 +241,7 @@ fn events_of_a_broker_outage_arrive_afterwards_also_across_a_restart() {
     wait_connected(&mut app);
     let mut cell = Cell::new();
     run(&mut app, &mut cell, 0, 30, |_, _| {});
-    assert!(app
-        .flush(Duration::from_secs(10), 3.0, 1_765_630_003.0)
-        .unwrap());
+    assert!(app.flush(Duration::from_secs(10), at(3.0)).unwrap());
     assert_eq!(events(&sub).len(), 2, "the references were established");
 
     // The broker goes away; fixture-a moves, then pallet; the appliance is restarted in the
@@ -252,7 +254,8 @@ fn events_of_a_broker_outage_arrive_afterwards_also_across_a_restart() {
     });
     drop(app);
     let mut app = Appliance::open(
-        options(&state, false),
+        &state,
+        options(false),
         Some(link(&broker.url(), "cw-app-outage-2")),
         None,
     )
@@ -262,7 +265,10 @@ fn events_of_a_broker_outage_arrive_afterwards_also_across_a_restart() {
             c.world_from_component[1] = pose(0.0, -5.0, 0.0) * c.world_from_component[1];
         }
     });
-    assert!(app.outbox_len() >= 2, "both events wait in the outbox");
+    assert!(
+        app.core().outbox_len() >= 2,
+        "both events wait in the outbox"
+    );
     broker.restart();
     // The first subscriber lost its subscription with the broker; a fresh one subscribes
     // before the appliance handles its reconnect (the link reports it; the appliance acts on
@@ -271,8 +277,7 @@ fn events_of_a_broker_outage_arrive_afterwards_also_across_a_restart() {
     let sub = Subscriber::start(broker.port, "cellwatch/cell-a/events");
     wait_connected(&mut app);
     assert!(
-        app.flush(Duration::from_secs(20), 9.0, 1_765_630_009.0)
-            .unwrap(),
+        app.flush(Duration::from_secs(20), at(9.0)).unwrap(),
         "the outbox drained"
     );
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -336,24 +341,24 @@ fn response(
 }
 
 #[test]
-fn commands_are_answered_and_bad_ones_change_nothing() {
+fn signed_commands_act_over_the_broker_and_a_retained_one_does_not() {
     let broker = Broker::start("appliance_commands");
     let state = scratch_dir("appliance_commands_state");
     let key_text = "a test key of thirty-two bytes!!";
     let auth = CommandAuth::from_key_file_bytes(key_text.as_bytes()).unwrap();
     let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
     // A retained request, there before the appliance subscribes, arrives flagged retained at
-    // its subscription and is ignored (no response, no change): it would act again at every
-    // connect otherwise.
-    let inner_r = format!(r#"{{"cmd":"rebaseline","ts":1765630000,"request_id":"kept"}}"#);
+    // its subscription and is ignored (no response, no change).
+    let inner_r = r#"{"cmd":"rebaseline","ts":1765630000,"request_id":"kept"}"#;
     request(
         broker.port,
         "rebaseline",
-        &serde_json::json!({"request": inner_r, "hmac": auth.sign(&inner_r)}).to_string(),
+        &serde_json::json!({"request": inner_r, "hmac": auth.sign(inner_r)}).to_string(),
         true,
     );
     let mut app = Appliance::open(
-        options(&state, true),
+        &state,
+        options(true),
         Some(link(&broker.url(), "cw-app-commands")),
         Some(CommandAuth::from_key_file_bytes(key_text.as_bytes()).unwrap()),
     )
@@ -361,15 +366,16 @@ fn commands_are_answered_and_bad_ones_change_nothing() {
     wait_connected(&mut app);
     let mut cell = Cell::new();
     run(&mut app, &mut cell, 0, 30, |_, _| {});
-    // Move fixture-a so a rebaseline has something to change.
     run(&mut app, &mut cell, 30, 20, |t, c| {
         if (t - 3.0).abs() < 1e-9 {
             c.world_from_component[0] = pose(6.0, 0.0, 0.0) * c.world_from_component[0];
         }
     });
-    assert_eq!(app.monitor().state(0).unwrap().status.as_str(), "moved");
-
-    // Unsigned, wrongly signed and replayed requests are refused and change nothing.
+    assert_eq!(
+        app.core().monitor().state(0).unwrap().status.as_str(),
+        "moved"
+    );
+    // Unsigned: refused.
     request(
         broker.port,
         "rebaseline",
@@ -377,95 +383,47 @@ fn commands_are_answered_and_bad_ones_change_nothing() {
         false,
     );
     let r = response(&mut app, &mut cell, &sub, 50, "plain");
-    assert_eq!(r["status"], "error");
     assert!(
         r["error"].as_str().unwrap().contains("not authenticated"),
         "{r}"
     );
+    // Signed: it acts.
     let now = 1_765_630_005.0;
-    let inner = format!(
-        r#"{{"cmd":"rebaseline","ts":{now},"request_id":"forged","component":"fixture-a"}}"#
-    );
-    let forged = CommandAuth::from_key_file_bytes(b"the wrong key, also long enough").unwrap();
-    request(
-        broker.port,
-        "rebaseline",
-        &serde_json::json!({"request": inner, "hmac": forged.sign(&inner), "request_id": "forged"})
-            .to_string(),
-        false,
-    );
-    let r = response(&mut app, &mut cell, &sub, 60, "forged");
-    assert!(
-        r["error"].as_str().unwrap().contains("does not match"),
-        "{r}"
-    );
-    assert_eq!(app.monitor().state(0).unwrap().status.as_str(), "moved");
-
-    // A signed one works, once.
     let inner =
         format!(r#"{{"cmd":"rebaseline","ts":{now},"request_id":"good","component":"fixture-a"}}"#);
     let signed = serde_json::json!({"request": inner, "hmac": auth.sign(&inner)}).to_string();
     request(broker.port, "rebaseline", &signed, false);
-    let r = response(&mut app, &mut cell, &sub, 70, "good");
+    let r = response(&mut app, &mut cell, &sub, 60, "good");
     assert_eq!(r["status"], "ok", "{r}");
     assert_eq!(r["rebaselined"], serde_json::json!(["fixture-a"]));
-    assert_eq!(app.monitor().state(0).unwrap().status.as_str(), "ok");
-    request(broker.port, "rebaseline", &signed, false);
-    let deadline = Instant::now() + Duration::from_secs(5);
-    let mut n = 80;
-    let replay = loop {
-        run(&mut app, &mut cell, n, 1, |_, _| {});
-        n += 1;
-        let errors: Vec<Received> = sub
-            .messages()
-            .into_iter()
-            .filter(|r| r.topic.ends_with("/response/rebaseline") && r.payload.contains("replay"))
-            .collect();
-        if let Some(r) = errors.first() {
-            break r.clone();
-        }
-        assert!(Instant::now() < deadline, "no replay refusal");
-    };
-    assert!(replay.payload.contains("\"good\""));
+    assert_eq!(app.core().monitor().state(0).unwrap().status.as_str(), "ok");
     assert!(
         !sub.messages()
             .iter()
             .any(|r| r.topic.contains("/response/") && r.payload.contains("\"kept\"")),
         "a retained request was acted on"
     );
+    app.shutdown(at(10.0));
+}
 
-    // Malformed and unknown commands get an error response.
-    let status_inner = format!(r#"{{"cmd":"reboot","ts":{now},"request_id":"unknown"}}"#);
-    request(
-        broker.port,
-        "reboot",
-        &serde_json::json!({"request": status_inner, "hmac": auth.sign(&status_inner)}).to_string(),
-        false,
-    );
-    let r = response(&mut app, &mut cell, &sub, 100, "unknown");
-    assert!(
-        r["error"].as_str().unwrap().contains("unknown command"),
-        "{r}"
-    );
-    request(broker.port, "status", "this is not json", false);
-    let deadline = Instant::now() + Duration::from_secs(5);
-    let mut n = 110;
-    loop {
-        run(&mut app, &mut cell, n, 1, |_, _| {});
-        n += 1;
-        if sub
-            .messages()
-            .iter()
-            .any(|r| r.topic.ends_with("/response/status") && r.payload.contains("not UTF-8 JSON"))
-        {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "no error response for a non-JSON request"
-        );
-    }
-    app.shutdown();
+#[test]
+fn the_calibration_in_force_survives_a_restart_and_a_torn_newest_version_falls_back() {
+    let state = scratch_dir("appliance_calibration_state");
+    let first = calibration(431.3, "file:/etc/cellwatch/calibration.json", Some("ab"));
+    let second = calibration(432.1, "field recalibration", None);
+    let mut app = Appliance::open(&state, options(true), None, None).unwrap();
+    app.step(|core| core.install_calibration(at(0.0), first.clone()));
+    app.step(|core| core.install_calibration(at(1.0), second.clone()));
+    assert_eq!(app.core().calibration().unwrap().id, second.id);
+    drop(app);
+    let app = Appliance::open(&state, options(true), None, None).unwrap();
+    assert_eq!(app.core().calibration().unwrap().id, second.id);
+    assert!(app.core().has_calibration_file("ab"));
+    drop(app);
+    // The newest version torn by hand: the previous one is in force.
+    std::fs::write(state.join("calibration/calibration-000002.json"), "{").unwrap();
+    let app = Appliance::open(&state, options(true), None, None).unwrap();
+    assert_eq!(app.core().calibration().unwrap().id, first.id);
 }
 
 fn calibration(x_mm: f64, source: &str, sha: Option<&str>) -> CalibrationRecord {
@@ -487,355 +445,72 @@ fn calibration(x_mm: f64, source: &str, sha: Option<&str>) -> CalibrationRecord 
 }
 
 #[test]
-fn the_calibration_in_force_is_retained_named_by_info_and_its_history_answered() {
-    let broker = Broker::start("appliance_calibration");
-    let state = scratch_dir("appliance_calibration_state");
-    let mut app = Appliance::open(
-        options(&state, true),
-        Some(link(&broker.url(), "cw-app-calibration")),
-        None,
-    )
-    .unwrap();
-    wait_connected(&mut app);
-    let first = calibration(431.3, "file:/etc/cellwatch/calibration.json", Some("ab"));
-    let second = calibration(432.1, "field recalibration", None);
-    assert_ne!(first.id, second.id);
-    assert_eq!(app.install_calibration(first.clone()).unwrap(), 1);
-    assert_eq!(app.install_calibration(second.clone()).unwrap(), 2);
-    let mut cell = Cell::new();
-    run(&mut app, &mut cell, 0, 5, |_, _| {});
-    app.shutdown();
-
-    // A restart (a new process would do the same): the newest stays in force, and a new
-    // subscriber finds it retained, with the id that `…/info` names.
-    let mut app = Appliance::open(
-        options(&state, true),
-        Some(link(&broker.url(), "cw-app-calibration-2")),
-        None,
-    )
-    .unwrap();
-    assert_eq!(app.calibration().unwrap().id, second.id);
-    wait_connected(&mut app);
-    run(&mut app, &mut cell, 5, 5, |_, _| {});
-    let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
-    let retained = |topic: &str| -> serde_json::Value {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        loop {
-            if let Some(r) = sub.messages().iter().rev().find(|r| r.topic == topic) {
-                return serde_json::from_str(&r.payload).unwrap();
-            }
-            assert!(Instant::now() < deadline, "nothing retained on {topic}");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    };
-    let c = retained("cellwatch/cell-a/calibration");
-    assert_eq!(c["id"], second.id.as_str());
-    assert_eq!(c["ts"], "2026-12-13T12:00:00Z");
-    assert_eq!(c["base"]["translation_mm"][0], 432.1);
-    assert_eq!(c["model"], "rigid");
-    let info = retained("cellwatch/cell-a/info");
-    assert_eq!(info["calibration_id"], second.id.as_str());
-    assert_eq!(info["calibration_ts"], "2026-12-13T12:00:00Z");
-
-    request(
-        broker.port,
-        "calibration",
-        r#"{"request_id":"hist"}"#,
-        false,
-    );
-    let r = response(&mut app, &mut cell, &sub, 10, "hist");
-    assert_eq!(r["status"], "ok", "{r}");
-    assert_eq!(r["in_force"], second.id.as_str());
-    let history = r["history"].as_array().unwrap();
-    assert_eq!(history.len(), 2, "{r}");
-    assert_eq!(history[0]["id"], first.id.as_str());
-    assert_eq!(history[0]["source"], "file:/etc/cellwatch/calibration.json");
-    assert_eq!(history[0]["in_force"], false);
-    assert_eq!(history[1]["id"], second.id.as_str());
-    assert_eq!(history[1]["in_force"], true);
-    app.shutdown();
-
-    // The newest version torn by hand: named, and the previous one is in force.
-    std::fs::write(state.join("calibration/calibration-000002.json"), "{").unwrap();
-    let mut app = Appliance::open(options(&state, true), None, None).unwrap();
-    assert_eq!(app.calibration().unwrap().id, first.id);
-    let notes: Vec<String> = app.take_notes().into_iter().map(|n| n.1).collect();
-    let notes = notes.join("\n");
-    assert!(notes.contains("calibration-000002.json"), "{notes}");
-}
-
-#[test]
-fn the_robot_base_is_watched_while_a_calibration_is_in_force() {
-    use cellwatch::monitor::robot_watch::RobotWatchOptions;
-    use cellwatch::robot::RobotModel;
-    let broker = Broker::start("appliance_robot");
-    let state = scratch_dir("appliance_robot_state");
-    let mut opts = options(&state, false);
-    opts.robot_watch = Some(RobotWatchOptions::default());
-    let mut app = Appliance::open(opts, Some(link(&broker.url(), "cw-app-robot")), None).unwrap();
-    wait_connected(&mut app);
-    let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
-    let robot = RobotModel::preset("ur3").unwrap();
-    let record = calibration(431.3, "field recalibration", None);
-    let (world_from_base, flange_from_tool) = record.transforms().unwrap();
-    let stop = |app: &mut Appliance, k: usize, world_from_base: &Pose| {
-        let q: Vec<f64> = (0..6)
-            .map(|j| ((k * 7 + j * 3) % 11) as f64 * 0.25 - 1.2)
-            .collect();
-        let base_from_flange = robot.base_from_flange(&q);
-        let world_from_tool = world_from_base * base_from_flange * flange_from_tool;
-        app.on_robot_stop(
-            &base_from_flange,
-            &world_from_tool,
-            1_765_630_000.0 + k as f64,
-        )
-        .unwrap()
-    };
-    // No calibration yet: nothing is watched.
-    assert_eq!(stop(&mut app, 0, &world_from_base), None);
-    assert!(app.robot_state().is_none());
-    app.install_calibration(record).unwrap();
-    for k in 0..10 {
-        assert_eq!(stop(&mut app, k, &world_from_base), None);
-    }
-    let moved = pose(2.0, 0.0, 0.0) * world_from_base;
-    let events: Vec<_> = (10..30).filter_map(|k| stop(&mut app, k, &moved)).collect();
-    assert_eq!(events.len(), 1, "{events:?}");
-    app.service_link(Duration::from_millis(200), 3.0, 1_765_630_030.0)
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let ev = events_of(&sub, "robot_moved");
-        if let Some(e) = ev.first() {
-            assert_eq!(e["component"], "robot");
-            assert!(
-                (e["distance_mm"].as_f64().unwrap() - 2.0).abs() < 0.01,
-                "{e}"
-            );
-            break;
-        }
-        assert!(Instant::now() < deadline, "no robot_moved event");
-        app.service_link(Duration::from_millis(50), 3.0, 1_765_630_030.0)
-            .unwrap();
-    }
-    // Retained: a subscriber that comes later finds the robot's state.
-    let later = Subscriber::start(broker.port, "cellwatch/cell-a/robot/state");
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let state = loop {
-        if let Some(r) = later.messages().into_iter().find(|r| r.retained) {
-            break serde_json::from_str::<serde_json::Value>(&r.payload).unwrap();
-        }
-        assert!(Instant::now() < deadline, "no retained robot state");
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    assert_eq!(state["status"], "moved");
-    assert_eq!(state["threshold_mm"], 1.5);
-    assert!(
-        (state["distance_mm"].as_f64().unwrap() - 2.0).abs() < 0.01,
-        "{state}"
-    );
-}
-
-fn events_of(sub: &Subscriber, kind: &str) -> Vec<serde_json::Value> {
-    events(sub)
-        .into_iter()
-        .filter(|e| e["type"] == kind)
-        .collect()
-}
-
-#[test]
 fn the_button_acknowledges_and_recalibrates_and_the_led_says_so() {
     use cellwatch::app::controls::Controls;
     use cellwatch::hw::fake::{FakeButton, FakeLed};
     use cellwatch::hw::Indication;
-    let broker = Broker::start("appliance_button");
     let state = scratch_dir("appliance_button_state");
-    let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
-    let mut app = Appliance::open(
-        options(&state, true),
-        Some(link(&broker.url(), "cw-app-button")),
-        None,
-    )
-    .unwrap();
-    wait_connected(&mut app);
+    let mut app = Appliance::open(&state, options(true), None, None).unwrap();
     let (button, led) = (FakeButton::new(), FakeLed::new());
     let (press, lamp) = (button.handle(), led.handle());
     let mut controls = Controls::new(Some((Box::new(button), 30)), Some(Box::new(led)), 0);
     let mut cell = Cell::new();
     // Frames at 10 fps; the controls tick with every frame, as in `run`.
-    let frames = |app: &mut Appliance,
-                  cell: &mut Cell,
-                  controls: &mut Controls,
-                  from: u64,
-                  n: u64,
-                  before: &mut dyn FnMut(u64, &mut Cell)| {
+    let mut frames = |app: &mut Appliance, controls: &mut Controls, from: u64, n: u64| {
         for k in from..from + n {
-            before(k, cell);
-            run(app, cell, k, 1, |_, _| {});
+            run(app, &mut cell, k, 1, |t, c| {
+                if (t - 3.0).abs() < 1e-9 {
+                    c.world_from_component[0] = pose(6.0, 0.0, 0.0) * c.world_from_component[0];
+                }
+            });
             let t = k as f64 / FPS;
-            controls
-                .tick(app, (t * 1000.0) as u64, t, 1_765_630_000.0 + t)
-                .unwrap();
+            controls.tick(app, (t * 1000.0) as u64, at(t)).unwrap();
         }
     };
-    frames(&mut app, &mut cell, &mut controls, 0, 30, &mut |_, _| {});
+    frames(&mut app, &mut controls, 0, 30);
     assert_eq!(controls.indication(), Some(Indication::Running));
-    // fixture-a pushed by 6 mm: an alarm, and the LED blinks it.
-    frames(&mut app, &mut cell, &mut controls, 30, 20, &mut |k, c| {
-        if k == 30 {
-            c.world_from_component[0] = pose(6.0, 0.0, 0.0) * c.world_from_component[0];
-        }
-    });
+    // fixture-a pushed by 6 mm at 3 s: an alarm, and the LED blinks it.
+    frames(&mut app, &mut controls, 30, 20);
     assert_eq!(controls.indication(), Some(Indication::Alarm));
     let blinks = lamp.writes().len();
     // A short press (0.3 s): acknowledged, the LED back to running.
     press.press();
-    frames(&mut app, &mut cell, &mut controls, 50, 3, &mut |_, _| {});
+    frames(&mut app, &mut controls, 50, 3);
     press.release();
-    frames(&mut app, &mut cell, &mut controls, 53, 3, &mut |_, _| {});
+    frames(&mut app, &mut controls, 53, 3);
     assert_eq!(controls.indication(), Some(Indication::Running));
-    // A long press (3.5 s): the recalibration rebaselines (this build has no robot wiring).
+    // A long press (3.5 s): the recalibration rebaselines (no robot configured).
     press.press();
-    frames(&mut app, &mut cell, &mut controls, 56, 35, &mut |_, _| {});
+    frames(&mut app, &mut controls, 56, 35);
     press.release();
-    frames(&mut app, &mut cell, &mut controls, 91, 5, &mut |_, _| {});
+    frames(&mut app, &mut controls, 91, 5);
     assert_eq!(
         controls.indication(),
         Some(Indication::RecalibrationSucceeded)
     );
-    assert_eq!(app.monitor().state(0).unwrap().status.as_str(), "ok");
+    assert_eq!(app.core().monitor().state(0).unwrap().status.as_str(), "ok");
     assert!(lamp.writes().len() > blinks, "the LED was not written");
-    // The same over MQTT; a cancel with nothing running is refused.
-    request(broker.port, "recalibrate", r#"{"request_id":"rc1"}"#, false);
-    let r = response(&mut app, &mut cell, &sub, 96, "rc1");
-    assert_eq!(r["status"], "ok", "{r}");
-    request(broker.port, "cancel", r#"{"request_id":"cc1"}"#, false);
-    let r = response(&mut app, &mut cell, &sub, 120, "cc1");
-    assert_eq!(r["status"], "error", "{r}");
-    assert!(
-        r["error"]
-            .as_str()
-            .unwrap()
-            .contains("no recalibration is running"),
-        "{r}"
-    );
-    run(&mut app, &mut cell, 150, 5, |_, _| {});
-
-    let seen = events(&sub);
-    let of = |kind: &str| {
-        seen.iter()
-            .filter(|e| e["type"] == kind)
-            .cloned()
-            .collect::<Vec<_>>()
-    };
-    let ack = of("acknowledged");
-    assert_eq!(ack.len(), 1, "{seen:?}");
-    assert_eq!(ack[0]["components"], serde_json::json!(["fixture-a"]));
-    let recal = of("recalibrated");
-    assert_eq!(recal.len(), 2, "{seen:?}");
+    // The events went to the outbox on disk: acknowledged, then recalibrated.
+    let outbox = cellwatch::store::outbox::Outbox::open(&state.join("outbox")).unwrap();
+    let types: Vec<String> = outbox
+        .pending()
+        .unwrap()
+        .iter()
+        .map(|q| {
+            let e: serde_json::Value = serde_json::from_slice(&q.payload).unwrap();
+            e["type"].as_str().unwrap().to_string()
+        })
+        .collect();
     assert_eq!(
-        recal[0]["components"],
-        serde_json::json!(["fixture-a", "pallet"])
+        types,
+        [
+            "reference_established",
+            "reference_established",
+            "moved",
+            "acknowledged",
+            "reference_established",
+            "reference_established",
+            "recalibrated"
+        ]
     );
-    assert!(of("recalibration_failed").is_empty(), "{seen:?}");
-}
-
-#[test]
-fn a_robot_recalibration_installs_only_a_passed_result_and_says_what_changed() {
-    use cellwatch::protocol::recalibration::{Action, Input, RecalibrationOptions, Trigger};
-    let broker = Broker::start("appliance_robot_recalibration");
-    let state = scratch_dir("appliance_robot_recalibration_state");
-    let mut opts = options(&state, false);
-    opts.recalibration = RecalibrationOptions {
-        robot: true,
-        program: Some("cellwatch_path.urp".into()),
-        ..RecalibrationOptions::default()
-    };
-    let mut app = Appliance::open(opts, Some(link(&broker.url(), "cw-app-recal")), None).unwrap();
-    wait_connected(&mut app);
-    let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
-    let mut cell = Cell::new();
-    run(&mut app, &mut cell, 0, 30, |_, _| {});
-    let old = calibration(431.3, "file:/etc/cellwatch/calibration.json", Some("ab"));
-    app.install_calibration(old.clone()).unwrap();
-
-    // A failing gate: the old calibration stays in force and the reason is the event's.
-    app.recalibration_input(Input::Start(Trigger::Button), 3.0, 1_765_630_003.0)
-        .unwrap();
-    assert_eq!(app.state().0, "calibrating");
-    assert_eq!(
-        app.take_robot_actions(),
-        [Action::StartProgram("cellwatch_path.urp".into())]
-    );
-    let t = 1_765_630_004.0;
-    app.recalibration_input(Input::ProgramStarted, 4.0, t)
-        .unwrap();
-    assert_eq!(app.take_robot_actions(), [Action::BeginRecording]);
-    app.recalibration_input(Input::PoseStored { poses: 3 }, 5.0, t)
-        .unwrap();
-    app.recalibration_input(Input::ProgramStopped, 6.0, t)
-        .unwrap();
-    assert_eq!(
-        app.take_robot_actions(),
-        [Action::EndRecording, Action::Solve]
-    );
-    app.recalibration_solved(
-        Err("base parameter z0 is not determined by the data".into()),
-        7.0,
-        t,
-    )
-    .unwrap();
-    assert_eq!(app.calibration().unwrap().id, old.id);
-    assert_eq!(app.state().0, "running");
-
-    // A passing one: installed, and the event says how far base and tool moved.
-    app.recalibration_input(Input::Start(Trigger::Button), 8.0, t)
-        .unwrap();
-    app.take_robot_actions();
-    app.recalibration_input(Input::ProgramStarted, 9.0, t)
-        .unwrap();
-    app.recalibration_input(Input::PoseStored { poses: 12 }, 10.0, t)
-        .unwrap();
-    app.recalibration_input(Input::ProgramStopped, 11.0, t)
-        .unwrap();
-    app.take_robot_actions();
-    let new = calibration(433.3, "field recalibration", None);
-    app.recalibration_solved(Ok(new.clone()), 12.0, t).unwrap();
-    assert_eq!(app.calibration().unwrap().id, new.id);
-    assert_eq!(
-        app.calibrations().load().unwrap().current.unwrap().1.id,
-        new.id
-    );
-
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let (failed, done) = loop {
-        app.service_link(Duration::from_millis(50), 12.0, t)
-            .unwrap();
-        let (f, d) = (
-            events_of(&sub, "recalibration_failed"),
-            events_of(&sub, "recalibrated"),
-        );
-        if !f.is_empty() && !d.is_empty() {
-            break (f, d);
-        }
-        assert!(Instant::now() < deadline, "no recalibration events");
-    };
-    assert_eq!(failed.len(), 1);
-    assert!(
-        failed[0]["reason"]
-            .as_str()
-            .unwrap()
-            .contains("z0 is not determined"),
-        "{}",
-        failed[0]
-    );
-    assert_eq!(done.len(), 1);
-    let c = &done[0]["calibration"];
-    assert_eq!(c["id"], new.id.as_str());
-    assert_eq!(c["previous_id"], old.id.as_str());
-    assert!(
-        (c["base_change_mm"].as_f64().unwrap() - 2.0).abs() < 1e-9,
-        "{c}"
-    );
-    assert_eq!(c["tool_change_mm"].as_f64().unwrap(), 0.0);
 }

@@ -354,9 +354,11 @@ fn v4l2_refuses_what_is_not_a_capture_device() {
     );
 }
 
-/// Captures from every `/dev/video*` capture node that opens at 640x480; there is none on the
-/// build machine (the note says so), where this test only confirms that.
+/// Captures from every `/dev/video*` capture node that opens at 640x480. The build machines have
+/// no camera: run it where one is (`cargo test --test it cameras::v4l2_real -- --ignored`); the
+/// VM stage (`scripts/vm-test.sh`) runs the capture against real kernel drivers.
 #[test]
+#[ignore = "needs a V4L2 camera (/dev/video*); run with --ignored where one is"]
 fn v4l2_real_capture_where_a_camera_is_there() {
     let mut nodes: Vec<_> = std::fs::read_dir("/dev")
         .unwrap()
@@ -369,10 +371,10 @@ fn v4l2_real_capture_where_a_camera_is_there() {
         })
         .collect();
     nodes.sort();
-    if nodes.is_empty() {
-        eprintln!("no /dev/video* here: the real V4L2 capture did not run");
-        return;
-    }
+    assert!(
+        !nodes.is_empty(),
+        "no /dev/video* here: this test needs a V4L2 camera"
+    );
     let mut errors = Vec::new();
     let mut captured = 0;
     for node in &nodes {

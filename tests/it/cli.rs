@@ -437,7 +437,7 @@ fn a_corrupt_png_leaves_only_cellwatchs_message_on_stderr() {
         cellwatch::vision::Distortion::from_slice(&[0.0; 5]).unwrap(),
     )
     .unwrap();
-    camera.write_yaml_file(&dir.join("camera.yaml")).unwrap();
+    cellwatch::store::camera_file::write(&dir.join("camera.yaml"), &camera).unwrap();
     // A real PNG, then its compressed data scrambled (the header and chunks stay intact) and
     // another one cut short: the decoders of C libraries print their own warnings for these.
     let image = cellwatch::vision::GreyImage::new(

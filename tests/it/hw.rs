@@ -174,16 +174,16 @@ impl Drop for SimChip {
     }
 }
 
+/// The button and LED on a gpio-sim chip. No kernel here has gpio-sim (Debian's lacks it):
+/// run it on one that does, as root (`cargo test --test it hw::the_gpiocdev -- --ignored`).
 #[test]
+#[ignore = "needs the gpio-sim kernel module and configfs; run with --ignored where they are"]
 fn the_gpiocdev_path_against_gpio_sim_where_the_kernel_has_it() {
-    if !SimChip::available() {
-        eprintln!(
-            "gpio-sim is not available here ({} missing: no configfs or no gpio-sim module): \
-             the gpiocdev lookup ran only against /dev without chips",
-            SimChip::CONFIGFS
-        );
-        return;
-    }
+    assert!(
+        SimChip::available(),
+        "gpio-sim is not available here ({} missing: no configfs or no gpio-sim module)",
+        SimChip::CONFIGFS
+    );
     let sim = SimChip::make(&["CW_BUTTON", "CW_LED", "CW_BUSY"]).expect("make a gpio-sim chip");
     let chip_path = format!("/dev/{}", sim.chip_name);
     // Found by name, on any chip or on the named one.

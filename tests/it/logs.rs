@@ -14,9 +14,11 @@ use crate::support::scratch_dir;
 fn write_faulty_cell(dir: &Path) {
     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("demo");
     std::fs::copy(demo.join("rigs.toml"), dir.join("rigs.toml")).unwrap();
-    cellwatch::sim::virtual_cell::default_camera_model(640, 480)
-        .write_yaml_file(&dir.join("camera.yaml"))
-        .unwrap();
+    cellwatch::store::camera_file::write(
+        &dir.join("camera.yaml"),
+        &cellwatch::sim::virtual_cell::default_camera_model(640, 480),
+    )
+    .unwrap();
     std::fs::write(
         dir.join("run.toml"),
         "device_id = \"log-cell\"\nstate_dir = \"state\"\nrigs = \"rigs.toml\"\n\
@@ -43,7 +45,7 @@ fn log_of_run(dir: &Path, name: &str, extra: &[&str], journal: bool) -> String {
         let m = file.metadata().unwrap();
         cmd.env("JOURNAL_STREAM", format!("{}:{}", m.dev(), m.ino()));
     }
-    let mut child = cmd.stderr(file).spawn().unwrap();
+    let mut child = crate::support::Process::new(cmd.stderr(file).spawn().unwrap());
     let deadline = Instant::now() + Duration::from_secs(20);
     let read = || std::fs::read_to_string(&path).unwrap_or_default();
     while !read().contains("camera fault") {
@@ -118,7 +120,8 @@ fn log_level_warn_keeps_the_faults_only() {
     assert!(log.contains(" WARN camera fault: "), "{log}");
     // RUST_LOG is the fallback; an invalid one is named with the fix, and info is used.
     let out = Command::new(env!("CARGO_BIN_EXE_cellwatch"))
-        .args(["broker", "--port", "0"])
+        .args(["run", "--config"])
+        .arg(dir.join("no-such-config.toml"))
         .env("RUST_LOG", "cellwatch=loud")
         .output()
         .unwrap();

@@ -7,7 +7,6 @@ mod calibrate;
 mod cameras;
 mod cli;
 mod dashboard;
-mod embedded_broker;
 mod fuzz_regressions;
 mod holdout;
 mod hw;

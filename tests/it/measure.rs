@@ -11,7 +11,7 @@ use std::collections::HashSet;
 use std::io::{ErrorKind, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
@@ -19,7 +19,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 use cellwatch::app::measure::{self, EndReason, MeasureConfig, Pacing, Sources};
-use cellwatch::capture::sim::SimSource;
+use cellwatch::capture::sim::{SharedJoints, SimSource};
 use cellwatch::capture::{CaptureError, Frame, FrameSource};
 use cellwatch::joints::{JointError, JointSample, JointSource, NextSample};
 use cellwatch::robot::RobotModel;
@@ -29,7 +29,7 @@ use cellwatch::time::{Clock, FakeClock, SharedClock};
 use cellwatch::vision::RenderOptions;
 
 use crate::support::broker::{Broker, Publisher};
-use crate::support::{rtde_wire, scratch_dir};
+use crate::support::{rtde_wire, scratch_dir, Process};
 
 /// Image size of the simulated camera: small, so rendering and detection are quick.
 const WIDTH_PX: u32 = 640;
@@ -286,7 +286,7 @@ fn write_config(dir: &Path, name: &str, joints_source: &str, extra: &str) -> Pat
 }
 
 /// Starts `cellwatch measure`, stdout and stderr into files beside the config.
-fn spawn_measure(config: &Path, out: &Path, tag: &str) -> (Child, PathBuf, PathBuf) {
+fn spawn_measure(config: &Path, out: &Path, tag: &str) -> (Process, PathBuf, PathBuf) {
     let dir = config.parent().unwrap();
     let (so, se) = (
         dir.join(format!("{tag}.stdout")),
@@ -301,13 +301,14 @@ fn spawn_measure(config: &Path, out: &Path, tag: &str) -> (Child, PathBuf, PathB
         .stdout(std::fs::File::create(&so).unwrap())
         .stderr(std::fs::File::create(&se).unwrap())
         .spawn()
+        .map(Process::new)
         .expect("start cellwatch measure");
     (child, so, se)
 }
 
 /// Waits for the child until `until()` holds (then kills it) or it exits; kills it at the
 /// deadline and fails.
-fn wait_child(mut child: Child, so: &Path, se: &Path, until: &dyn Fn() -> bool) -> Output {
+fn wait_child(mut child: Process, so: &Path, se: &Path, until: &dyn Fn() -> bool) -> Output {
     let deadline = Instant::now() + RUN_DEADLINE;
     let status = loop {
         if let Some(status) = child.try_wait().unwrap() {
@@ -621,10 +622,7 @@ fn an_image_directory_plays_once_in_name_order() {
     std::fs::create_dir_all(&frames).unwrap();
     let stop = stops()[0].clone();
     let cell = VirtualCell::new(RobotModel::preset("ur3").unwrap(), 1, WIDTH_PX, HEIGHT_PX);
-    cell.cameras[0]
-        .model
-        .write_yaml_file(&dir.join("camera.yaml"))
-        .unwrap();
+    cellwatch::store::camera_file::write(&dir.join("camera.yaml"), &cell.cameras[0].model).unwrap();
     let mut sim = SimSource::new(cell, RenderOptions::default(), "default").unwrap();
     sim.joints().set(&stop);
     for i in 0..12 {
@@ -1156,7 +1154,7 @@ impl JointSource for ScriptedFeed {
 /// A camera that takes one frame period of the fake clock per frame, as a real one blocks
 /// until its next frame.
 struct CameraOnClock {
-    sim: SimSource,
+    sim: Box<dyn FrameSource>,
     clock: Arc<FakeClock>,
     period: Duration,
 }
@@ -1221,8 +1219,19 @@ fn run_on_fake_clock(
     let clock = Arc::new(FakeClock::new());
     let c = clock.clone();
     let result = measure::run_with(&config, &out, &mut |_| {}, move |cfg| {
-        let sim = measure::sim_camera(cfg)?;
-        let state = sim.joints();
+        let state = SharedJoints::new();
+        let sim = cellwatch::capture::open(
+            cfg.camera().source(),
+            &cellwatch::capture::SourceSetup {
+                camera: cfg.camera_model(),
+                fps: cfg.camera().fps(),
+                exposure_us: None,
+                rigs: cfg.rigs(),
+                world_rig: cfg.world_rig_index(),
+                robot: Some((cfg.robot(), cfg.tool_rig_index())),
+                joints: &state,
+            },
+        )?;
         let shared: SharedClock = c.clone();
         Ok(Sources {
             joints: Box::new(ScriptedFeed {

@@ -9,7 +9,7 @@
 //! hang CI.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
@@ -23,7 +23,7 @@ use cellwatch::hw::fake::{FakeButton, FakeButtonHandle};
 use cellwatch::store::calibration::CalibrationStore;
 
 use crate::broker::{Broker, Subscriber};
-use crate::support::scratch_dir;
+use crate::support::{scratch_dir, Process};
 use crate::ur_cell::{self, IdleScript, UrCell, UrCellConfig, PROGRAM};
 
 const DEVICE: &str = "cell-r";
@@ -588,7 +588,7 @@ fn a_joint_feed_that_falls_silent_is_opened_again() {
 // ---------------------------------------------------------------------------------------------
 // Power cuts: the binary, killed
 
-fn spawn_run(bench: &Bench, tag: &str) -> (Child, PathBuf) {
+fn spawn_run(bench: &Bench, tag: &str) -> (Process, PathBuf) {
     let log = bench.dir.join(format!("{tag}.log"));
     let child = Command::new(env!("CARGO_BIN_EXE_cellwatch"))
         .args(["run", "--config"])
@@ -597,6 +597,7 @@ fn spawn_run(bench: &Bench, tag: &str) -> (Child, PathBuf) {
         .stdout(Stdio::null())
         .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
         .spawn()
+        .map(Process::new)
         .expect("cellwatch run");
     (child, log)
 }
@@ -672,9 +673,20 @@ fn a_power_cut_while_recording_keeps_the_old_calibration_and_the_session_resumes
     assert!(bench.events("recalibrated").is_empty());
 
     // Restarted: the old calibration is in force; a new recalibration continues the session.
+    // The request goes out once the second process is online: it subscribes to its requests
+    // before it announces itself, and a request sent earlier would reach no one.
+    let online = || {
+        bench
+            .sub
+            .messages()
+            .iter()
+            .filter(|m| m.topic.ends_with("/available") && m.payload == "online")
+            .count()
+    };
+    let online_before = online();
     let (mut child, log2) = spawn_run(&bench, "second");
     let deadline = Instant::now() + Duration::from_secs(60);
-    while !read(&log2).contains("calibration in force") {
+    while !read(&log2).contains("calibration in force") || online() == online_before {
         assert!(Instant::now() < deadline, "{}", read(&log2));
         thread::sleep(Duration::from_millis(100));
     }

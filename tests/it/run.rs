@@ -6,11 +6,11 @@
 //! cleanly with `offline`.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::broker::{Broker, Subscriber};
-use crate::support::scratch_dir;
+use crate::support::{scratch_dir, Process};
 
 /// A small, fast cell: 960x540, the camera 1 m away, two components.
 fn write_cell(dir: &Path, port: u16, duration_s: Option<f64>) {
@@ -42,7 +42,7 @@ fn write_cell(dir: &Path, port: u16, duration_s: Option<f64>) {
     .unwrap();
 }
 
-fn start(dir: &Path, exit_at_end: bool) -> Child {
+fn start(dir: &Path, exit_at_end: bool) -> Process {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cellwatch"));
     cmd.args(["run", "--config"]).arg(dir.join("run.toml"));
     if exit_at_end {
@@ -53,6 +53,7 @@ fn start(dir: &Path, exit_at_end: bool) -> Child {
             std::fs::File::create(dir.join(format!("run-{}.log", std::process::id()))).unwrap(),
         ))
         .spawn()
+        .map(Process::new)
         .expect("start cellwatch run")
 }
 
@@ -216,9 +217,11 @@ fn a_recording_replays_with_its_own_timing_and_no_broker_logs_the_events() {
         "{times}"
     );
     // Replay it from images: (the recording's intrinsics are the sim camera's), no [mqtt].
-    cellwatch::sim::virtual_cell::default_camera_model(960, 540)
-        .write_yaml_file(&dir.join("camera.yaml"))
-        .unwrap();
+    cellwatch::store::camera_file::write(
+        &dir.join("camera.yaml"),
+        &cellwatch::sim::virtual_cell::default_camera_model(960, 540),
+    )
+    .unwrap();
     let config = std::fs::read_to_string(dir.join("run.toml")).unwrap();
     let config = config
         .replace(

@@ -5,7 +5,7 @@
 //! names; the packaged default config and the board profiles are valid TOML.
 //!
 //! Where `systemd-analyze` is missing, the two systemd checks are skipped with a printed
-//! reason, except under CI (`CI` set), where a missing `systemd-analyze` fails: scripts/deps.sh
+//! reason, except under CI (`support::running_in_ci`), where a missing `systemd-analyze` fails: scripts/deps.sh
 //! installs it.
 
 use std::path::{Path, PathBuf};
@@ -36,7 +36,7 @@ fn systemd_analyze() -> Option<&'static str> {
     if found {
         return Some("systemd-analyze");
     }
-    if std::env::var_os("CI").is_some() {
+    if crate::support::running_in_ci() {
         panic!(
             "systemd-analyze is not installed but CI is set: scripts/deps.sh installs `systemd`"
         );
@@ -333,9 +333,11 @@ fn board_profiles_pass_the_run_configs_own_checks() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     for profile in ["raspberrypi5", "raspberrypi4", "generic-aarch64"] {
         let dir = scratch_dir(&format!("board_profile_{profile}"));
-        cellwatch::sim::virtual_cell::default_camera_model(1280, 720)
-            .write_yaml_file(&dir.join("camera.yaml"))
-            .unwrap();
+        cellwatch::store::camera_file::write(
+            &dir.join("camera.yaml"),
+            &cellwatch::sim::virtual_cell::default_camera_model(1280, 720),
+        )
+        .unwrap();
         let text = format!(
             "device_id = \"box\"\nstate_dir = \"state\"\nrigs = \"{}\"\n{}\n\
              [world]\nboard = \"world\"\n[[component]]\nname = \"pallet\"\nboard = \"pallet\"\n",

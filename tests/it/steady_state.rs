@@ -10,6 +10,7 @@ use std::path::Path;
 use cellwatch::alloc_count::{allocations_during, CountingAllocator};
 use cellwatch::app::appliance::Appliance;
 use cellwatch::app::run::{appliance_options, open_source, FrameWork};
+use cellwatch::appliance::Now;
 use cellwatch::config::run::RunConfig;
 use cellwatch::vision::{FramePath, GreyImage};
 
@@ -42,20 +43,25 @@ fn the_steady_state_frame_loop_allocates_nothing() {
 
     let dir = crate::support::scratch_dir("steady-state");
     let config = demo_config(&dir);
-    let mut app = Appliance::open(appliance_options(&config), None, None).unwrap();
+    let mut app =
+        Appliance::open(&config.state_dir, appliance_options(&config), None, None).unwrap();
     let mut work = FrameWork::new(&config).unwrap();
-    let mut source = open_source(&config).unwrap();
+    let mut source = open_source(&config, &Default::default()).unwrap();
     // Frames 0..58 (5.8 s; the demo pushes its fixture at 6 s).
     let frames: Vec<GreyImage> = (0..58)
         .map(|_| source.next_frame().unwrap().unwrap().image.clone())
         .collect();
     // Warm up: every reference established (events, stored layouts), tracking in place.
+    let at = |s: f64| Now {
+        monitor_s: s,
+        unix_s: 1.8e9 + s,
+    };
     let mut quiet = 0;
     let mut k = 0;
     while quiet < 10 || k < 30 {
         assert!(k < 40, "the references were not established in {k} frames");
         let report = work
-            .frame(&mut app, &frames[k], k as f64 / 10.0, 1.8e9)
+            .frame(&mut app, &frames[k], at(k as f64 / 10.0))
             .unwrap()
             .unwrap();
         quiet = if report.events == 0 { quiet + 1 } else { 0 };
@@ -64,7 +70,7 @@ fn the_steady_state_frame_loop_allocates_nothing() {
     let (mut total, mut tracked) = (0, 0);
     for (n, image) in frames.iter().enumerate().skip(k) {
         let (report, allocations) =
-            allocations_during(|| work.frame(&mut app, image, n as f64 / 10.0, 1.8e9 + n as f64));
+            allocations_during(|| work.frame(&mut app, image, at(n as f64 / 10.0)));
         let report = report.unwrap().unwrap();
         assert_eq!(report.events, 0, "frame {n}");
         total += allocations;

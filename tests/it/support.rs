@@ -1,7 +1,7 @@
 //! Shared test helpers: where the published datasets are, and running the built binary.
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output};
 
 /// A file of the published datasets, `../shared/datasets/vsb-ur3/FILE` beside the project: the
 /// one way a test reaches them. In CI (the environment variable `CI` set to anything but empty,
@@ -37,6 +37,45 @@ pub fn dataset_or_skip(path: PathBuf, in_ci: bool) -> Option<PathBuf> {
         path.display()
     );
     None
+}
+
+/// A child process of a test, killed and reaped when it is dropped: a test that fails halfway
+/// leaves no `cellwatch run` behind to load the machine.
+#[allow(dead_code)]
+pub struct Process(Option<Child>);
+
+#[allow(dead_code)]
+impl Process {
+    pub fn new(child: Child) -> Process {
+        Process(Some(child))
+    }
+
+    /// Waits for the process to end by itself and collects its output.
+    pub fn wait_with_output(mut self) -> std::io::Result<Output> {
+        self.0.take().expect("a process").wait_with_output()
+    }
+}
+
+impl std::ops::Deref for Process {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        self.0.as_ref().expect("a process")
+    }
+}
+
+impl std::ops::DerefMut for Process {
+    fn deref_mut(&mut self) -> &mut Child {
+        self.0.as_mut().expect("a process")
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        if let Some(child) = self.0.as_mut() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
 }
 
 /// Runs the `cellwatch` binary with the given arguments.

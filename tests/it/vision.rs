@@ -92,7 +92,7 @@ fn render_scene(
     options: &RenderOptions,
 ) -> cellwatch::vision::GreyImage {
     let list: Vec<Rig> = rigs.iter().map(|(r, _)| r.clone()).collect();
-    let patterns = MarkerPatterns::for_rigs(&list).unwrap();
+    let patterns = MarkerPatterns::for_markers(cellwatch::vision::rig::marker_keys(&list)).unwrap();
     let scene: Vec<RigInScene> = rigs
         .iter()
         .map(|(r, p)| RigInScene {

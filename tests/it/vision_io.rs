@@ -347,7 +347,7 @@ fn write_session(dir: &Path) -> (CameraModel, Rig) {
         Distortion::from_slice(&[-0.12, 0.05, 0.0004, -0.0003, 0.0]).unwrap(),
     )
     .unwrap();
-    camera.write_yaml_file(&dir.join("camera.yaml")).unwrap();
+    cellwatch::store::camera_file::write(&dir.join("camera.yaml"), &camera).unwrap();
     let world = Rig::planar_grid("world", dict(), 2, 2, 70.0, 20.0, 0).unwrap();
     // A complete session.toml: the tool rig is not in the images, which detect reports as such.
     let tool = Rig::gridboard_3d("tool", dict(), 10).unwrap();
@@ -372,7 +372,10 @@ fn detect_command_prints_the_interface_json_and_fails_on_unreadable_images() {
     let facing = exp_so3(&Vector3::new(std::f64::consts::PI, 0.0, 0.0))
         * exp_so3(&Vector3::new(0.2, -0.15, 0.1));
     let truth = pose_from_parts(&facing, &Vector3::new(30.0, -20.0, 1200.0));
-    let patterns = MarkerPatterns::for_rigs(std::slice::from_ref(&world)).unwrap();
+    let patterns = MarkerPatterns::for_markers(cellwatch::vision::rig::marker_keys(
+        std::slice::from_ref(&world),
+    ))
+    .unwrap();
     let img = render(
         &camera,
         &[RigInScene {
@@ -438,7 +441,11 @@ fn detect_command_prints_the_interface_json_and_fails_on_unreadable_images() {
     }
     let stray = Rig::planar_grid("stray", dict(), 1, 1, 60.0, 0.0, 100).unwrap();
     let stray_pose = pose_from_parts(&facing, &Vector3::new(-300.0, 150.0, 1300.0));
-    let patterns = MarkerPatterns::for_rigs(&[world.clone(), stray.clone()]).unwrap();
+    let patterns = MarkerPatterns::for_markers(cellwatch::vision::rig::marker_keys(&[
+        world.clone(),
+        stray.clone(),
+    ]))
+    .unwrap();
     let img = render(
         &camera,
         &[

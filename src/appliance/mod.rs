@@ -1,0 +1,505 @@
+//! The appliance core: every decision of `cellwatch run` between the frame loop, the broker
+//! and the box's state directory, as a pure machine. It takes values (a frame's view, what the
+//! MQTT link reported, a request, the button, a solve's result, what the shell could or could
+//! not store, and `now`) and returns [`Effect`]s (publish, subscribe, store an event, a layout
+//! or a calibration, remove an acknowledged event, a robot action, a log line) that the shell,
+//! `app::appliance`, carries out in order. No clock is read, no file and no socket touched
+//! here (`tests/it/layers.rs` holds the line), so every decision has a unit test without a
+//! broker (`tests.rs`).
+//!
+//! What it decides (the contracts are in docs/interfaces.md):
+//! - the monitor's events become MQTT events with ids unique across the box's life, queued
+//!   durably (the shell's outbox) before they are sent, and kept in memory until the broker
+//!   acknowledges them, so a broker outage, a restart or a full disk loses none;
+//! - the retained topics (`available`, `info`, `state`, `calibration`, each component's and the
+//!   robot's state, Home Assistant discovery) after each (re)connect, on change, and renewed at
+//!   least every `state_interval_s`;
+//! - the answers to `…/request/<cmd>` (`requests.rs`);
+//! - field recalibration: the recalibration machine's actions carried out, the install of a
+//!   calibration that passed, the report (`recalibration.rs`);
+//! - the robot base's watch and the button's acknowledgement (`events.rs`), the link's
+//!   bookkeeping (`link.rs`).
+//!
+//! Times: `Now::monitor_s` is the monitor's clock (a recording's frame time, or the monotonic
+//! clock of a live camera); `Now::unix_s` is the wall clock for the `ts` fields.
+//!
+//! Must not touch: pixels and detection (the loop hands in a [`View`]), files, sockets, rumqttc
+//! types, the clocks.
+
+mod effects;
+mod events;
+mod layout;
+mod link;
+mod recalibration;
+mod requests;
+#[cfg(test)]
+mod tests;
+
+use std::collections::VecDeque;
+
+pub use effects::{Effect, LogLevel, Publish, Qos, StoreKind};
+pub use events::{Indication, StepReport};
+pub use layout::{StoredLayout, StoredPose};
+pub use link::LinkEvent;
+
+use serde::Serialize;
+
+use crate::calibrate::record::CalibrationRecord;
+use crate::monitor::robot_watch::{RobotWatch, RobotWatchError, RobotWatchOptions};
+use crate::monitor::{ComponentSpec, Monitor, MonitorOptions};
+use crate::protocol::recalibration::{OptionsError, RecalibrationMachine, RecalibrationOptions};
+use crate::publish::requests::CommandAuth;
+use crate::publish::{rfc3339, InfoPayload, StatePayload, Topics};
+
+/// Default bound on the events kept until the broker acknowledges them (an event is a few
+/// hundred bytes: a few MB at most). Beyond it the oldest are dropped, and that is logged.
+pub const DEFAULT_OUTBOX_CAPACITY: usize = 10_000;
+
+/// The two clocks of one input, s.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Now {
+    /// The monitor's clock: a recording's frame time, or the monotonic clock of a camera.
+    pub monitor_s: f64,
+    /// The wall clock (Unix time) for the `ts` fields.
+    pub unix_s: f64,
+}
+
+/// How the appliance publishes; resolved from the run config.
+#[derive(Debug, Clone)]
+pub struct ApplianceOptions {
+    pub device_id: String,
+    pub prefix: String,
+    pub components: Vec<ComponentSpec>,
+    pub monitor: MonitorOptions,
+    /// Accept `…/request/<cmd>` at all.
+    pub commands: bool,
+    /// Home Assistant discovery prefix, when discovery is on.
+    pub discovery_prefix: Option<String>,
+    /// SHA-256 of the config file, hex.
+    pub config_hash: String,
+    /// Retained component states are renewed at least this often, s.
+    pub state_interval_s: f64,
+    /// Watch the robot base (a joint feed is configured); it is watched while a calibration is
+    /// in force.
+    pub robot_watch: Option<RobotWatchOptions>,
+    /// What a field recalibration does (with a robot: record, solve, gate, install).
+    pub recalibration: RecalibrationOptions,
+    /// Events kept until acknowledged, at most.
+    pub outbox_capacity: usize,
+}
+
+/// One event kept until the broker acknowledges it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PendingEvent {
+    pub seq: u64,
+    pub topic: String,
+    pub payload: Vec<u8>,
+}
+
+/// One stored calibration, as `request/calibration` lists it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CalibrationSummary {
+    pub version: u64,
+    pub id: String,
+    pub ts: String,
+    pub source: String,
+    /// SHA-256 of the file it was taken from, for a calibration from a file.
+    pub file_sha256: Option<String>,
+}
+
+impl CalibrationSummary {
+    pub fn of(version: u64, record: &CalibrationRecord) -> Self {
+        CalibrationSummary {
+            version,
+            id: record.id.clone(),
+            ts: record.ts.clone(),
+            source: record.source.clone(),
+            file_sha256: record.file_sha256.clone(),
+        }
+    }
+}
+
+/// What the shell read from the state directory at start.
+#[derive(Debug, Clone, Default)]
+pub struct Restored {
+    /// The newest good reference layout and its version.
+    pub layout: Option<(u64, StoredLayout)>,
+    /// Versions of the layout that did not read, and why (skipped for the one before).
+    pub skipped_layouts: Vec<String>,
+    /// The calibration in force (the newest good version).
+    pub calibration: Option<CalibrationRecord>,
+    /// Every stored calibration, oldest first.
+    pub calibration_history: Vec<CalibrationSummary>,
+    pub skipped_calibrations: Vec<String>,
+    /// Events of an earlier run not yet acknowledged, oldest first.
+    pub pending_events: Vec<PendingEvent>,
+    /// The last event number ever issued (the outbox keeps it), so ids keep growing.
+    pub last_event_seq: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CoreError {
+    #[error(transparent)]
+    Monitor(#[from] crate::monitor::MonitorError),
+    #[error(transparent)]
+    RobotWatch(#[from] RobotWatchError),
+    #[error(transparent)]
+    Recalibration(#[from] OptionsError),
+}
+
+/// The appliance core (see the module docs).
+pub struct ApplianceCore {
+    options: ApplianceOptions,
+    topics: Topics,
+    monitor: Monitor,
+    auth: Option<CommandAuth>,
+    /// The time of the latest input: what the shell's answers to effects are stamped with.
+    now: Now,
+    effects: Vec<Effect>,
+    /// The link: connected, and the publishes submitted but not yet reported sent (the outbox
+    /// seq of each; `None`: untracked), then those sent by packet id until acknowledged.
+    connected: bool,
+    submitted: VecDeque<Option<u64>>,
+    in_flight: Vec<(u16, u64)>,
+    reconnects: u64,
+    /// Events not yet acknowledged, oldest first, and the last number issued.
+    pending: VecDeque<PendingEvent>,
+    last_seq: u64,
+    /// What `…/state` says: the first frame makes it `running`; a source fault, a store fault
+    /// and a recalibration change it (`state_payload`).
+    running: bool,
+    source_fault: Option<String>,
+    store_fault: Option<(StoreKind, String)>,
+    calibrating: bool,
+    /// The state last published, so it is published on change only.
+    published_state: Option<(&'static str, Option<String>)>,
+    last_status: Vec<Option<&'static str>>,
+    last_state_publish_s: Vec<f64>,
+    calibration: Option<CalibrationRecord>,
+    calibration_history: Vec<CalibrationSummary>,
+    /// The robot base's watch, while a calibration is in force and joints come in.
+    robot: Option<RobotWatch>,
+    recalibration: RecalibrationMachine,
+    /// How the last recalibration ended (succeeded?) and when, s on the monitor's clock.
+    last_recalibration: Option<(bool, f64)>,
+    /// The solved calibration that passed the gate, until the machine says to install it.
+    pending_install: Option<CalibrationRecord>,
+    /// An install being stored, and the report that waits for its outcome.
+    storing: Option<recalibration::Storing>,
+    /// The components the running recalibration rebaselined (its report names them).
+    rebaselined: Vec<String>,
+    /// The alarms the button acknowledged; a new alarm shows on the LED again.
+    acknowledged: Vec<String>,
+}
+
+impl std::fmt::Debug for ApplianceCore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ApplianceCore")
+            .field("device_id", &self.options.device_id)
+            .finish()
+    }
+}
+
+impl ApplianceCore {
+    /// The core of a box whose state directory held `restored`; `auth` checks signed requests.
+    pub fn new(
+        options: ApplianceOptions,
+        auth: Option<CommandAuth>,
+        restored: Restored,
+    ) -> Result<ApplianceCore, CoreError> {
+        let mut effects = Vec::new();
+        let mut log = |level, line: String| effects.push(Effect::Log(level, line));
+        for s in &restored.skipped_layouts {
+            log(
+                LogLevel::Warn,
+                format!("reference layout {s}; using the previous version"),
+            );
+        }
+        let layout = restored.layout.as_ref().map(|(version, stored)| {
+            log(
+                LogLevel::Info,
+                format!(
+                    "reference layout version {version} ({}, {})",
+                    stored.reason, stored.ts
+                ),
+            );
+            stored.to_layout(&options.components)
+        });
+        let mut monitor = Monitor::new(
+            options.monitor.clone(),
+            options.components.clone(),
+            layout.as_ref(),
+        )?;
+        if let Some((_, stored)) = &restored.layout {
+            for (i, c) in options.components.iter().enumerate() {
+                if stored.moved.contains(&c.name) {
+                    monitor.restore_moved(i)?;
+                }
+            }
+        }
+        for s in &restored.skipped_calibrations {
+            log(
+                LogLevel::Warn,
+                format!("calibration {s}; using the previous version"),
+            );
+        }
+        if let Some(c) = &restored.calibration {
+            log(
+                LogLevel::Info,
+                format!("calibration in force: {} ({}, {})", c.id, c.source, c.ts),
+            );
+        }
+        if !restored.pending_events.is_empty() {
+            log(
+                LogLevel::Info,
+                format!(
+                    "{} event(s) from before are waiting in the outbox",
+                    restored.pending_events.len()
+                ),
+            );
+        }
+        let n = options.components.len();
+        let recalibration = RecalibrationMachine::new(options.recalibration.clone())?;
+        let last_seq = restored
+            .pending_events
+            .iter()
+            .map(|e| e.seq)
+            .fold(restored.last_event_seq, u64::max);
+        let mut core = ApplianceCore {
+            topics: Topics::new(&options.prefix, &options.device_id),
+            monitor,
+            auth,
+            now: Now::default(),
+            effects,
+            connected: false,
+            submitted: VecDeque::new(),
+            in_flight: Vec::new(),
+            reconnects: 0,
+            pending: restored.pending_events.into_iter().collect(),
+            last_seq,
+            running: false,
+            source_fault: None,
+            store_fault: None,
+            calibrating: false,
+            published_state: None,
+            last_status: vec![None; n],
+            last_state_publish_s: vec![f64::NEG_INFINITY; n],
+            calibration: None,
+            calibration_history: restored.calibration_history,
+            robot: None,
+            recalibration,
+            last_recalibration: None,
+            pending_install: None,
+            storing: None,
+            rebaselined: Vec::new(),
+            acknowledged: Vec::new(),
+            options,
+        };
+        if let Some(c) = restored.calibration {
+            core.put_calibration_in_force(c)?;
+        }
+        Ok(core)
+    }
+
+    /// Moves the effects decided since the last call into `out` (which must be empty; its
+    /// buffer becomes the core's, so a steady loop allocates nothing).
+    pub fn take_effects(&mut self, out: &mut Vec<Effect>) {
+        debug_assert!(out.is_empty());
+        std::mem::swap(out, &mut self.effects);
+    }
+
+    pub fn options(&self) -> &ApplianceOptions {
+        &self.options
+    }
+
+    pub fn topics(&self) -> &Topics {
+        &self.topics
+    }
+
+    pub fn monitor(&self) -> &Monitor {
+        &self.monitor
+    }
+
+    pub fn is_connected(&self) -> bool {
+        self.connected
+    }
+
+    pub fn reconnects(&self) -> u64 {
+        self.reconnects
+    }
+
+    /// Events not yet acknowledged by the broker.
+    pub fn outbox_len(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Whether everything has gone out: connected, no event waiting for its acknowledgement and
+    /// nothing submitted unsent (for `--exit-at-end`).
+    pub fn is_flushed(&self) -> bool {
+        self.connected && self.pending.is_empty() && self.submitted.is_empty()
+    }
+
+    /// The calibration in force, if any.
+    pub fn calibration(&self) -> Option<&CalibrationRecord> {
+        self.calibration.as_ref()
+    }
+
+    /// Whether a calibration taken from a file with this SHA-256 is among the stored ones.
+    pub fn has_calibration_file(&self, file_sha256: &str) -> bool {
+        self.calibration_history
+            .iter()
+            .any(|c| c.file_sha256.as_deref() == Some(file_sha256))
+    }
+
+    /// What `…/state` says now: `starting`, `running`, `calibrating` or `fault`, and the fault.
+    pub fn state(&self) -> (&'static str, Option<String>) {
+        if let Some(reason) = &self.source_fault {
+            return ("fault", Some(reason.clone()));
+        }
+        if let Some((kind, reason)) = &self.store_fault {
+            return (
+                "fault",
+                Some(format!("cannot write {}: {reason}", kind.as_str())),
+            );
+        }
+        if self.calibrating {
+            return ("calibrating", None);
+        }
+        if self.running {
+            ("running", None)
+        } else {
+            ("starting", None)
+        }
+    }
+
+    /// The frame source works again (a frame was processed): `running`, unless another fault
+    /// or a recalibration stands.
+    pub fn source_ok(&mut self, now: Now) {
+        self.now = now;
+        self.running = true;
+        self.source_fault = None;
+        self.state_changed();
+    }
+
+    /// The frame source failed (`reason` in words): `fault`.
+    pub fn source_failed(&mut self, now: Now, reason: String) {
+        self.now = now;
+        self.source_fault = Some(reason);
+        self.state_changed();
+    }
+
+    /// A write of the state directory failed: `fault` with the reason, an ERROR in the log.
+    /// The box goes on; what could not be stored stays in memory (events are still sent).
+    pub fn store_failed(&mut self, kind: StoreKind, reason: String) {
+        self.log(
+            LogLevel::Error,
+            format!(
+                "cannot write {}: {reason}; going on without it",
+                kind.as_str()
+            ),
+        );
+        self.store_fault = Some((kind, reason));
+        self.state_changed();
+    }
+
+    /// A write of `kind` succeeded: a store fault of that kind is over.
+    pub fn store_ok(&mut self, kind: StoreKind) {
+        if self.store_fault.as_ref().is_some_and(|(k, _)| *k == kind) {
+            self.log(
+                LogLevel::Info,
+                format!("{} can be written again", kind.as_str()),
+            );
+            self.store_fault = None;
+            self.state_changed();
+        }
+    }
+
+    /// Publishes `…/state` when what it says changed.
+    fn state_changed(&mut self) {
+        let state = self.state();
+        if self.published_state.as_ref() != Some(&state) {
+            self.publish_state();
+        }
+    }
+
+    fn log(&mut self, level: LogLevel, line: String) {
+        self.effects.push(Effect::Log(level, line));
+    }
+
+    /// A QoS 1 publish, when connected (else the retained renewal after the connect sends it).
+    fn publish(&mut self, topic: String, payload: Vec<u8>, retain: bool, outbox_seq: Option<u64>) {
+        if !self.connected {
+            return;
+        }
+        self.effects.push(Effect::Publish(Publish {
+            topic,
+            payload,
+            qos: Qos::AtLeastOnce,
+            retain,
+            outbox_seq,
+        }));
+    }
+
+    fn publish_json<T: Serialize>(&mut self, topic: String, payload: &T, retain: bool) {
+        if !self.connected {
+            return;
+        }
+        let bytes = serde_json::to_vec(payload).expect("payload types serialise");
+        self.publish(topic, bytes, retain, None);
+    }
+
+    fn publish_state(&mut self) {
+        let (state, fault) = self.state();
+        self.published_state = Some((state, fault.clone()));
+        let payload = StatePayload {
+            state,
+            fault,
+            ts: rfc3339(self.now.unix_s),
+        };
+        let topic = self.topics.state();
+        self.publish_json(topic, &payload, true);
+    }
+
+    fn info(&self) -> InfoPayload {
+        InfoPayload {
+            version: env!("CARGO_PKG_VERSION"),
+            device_id: self.options.device_id.clone(),
+            config_hash: self.options.config_hash.clone(),
+            calibration_id: self.calibration.as_ref().map(|c| c.id.clone()),
+            calibration_ts: self.calibration.as_ref().map(|c| c.ts.clone()),
+            components: self
+                .options
+                .components
+                .iter()
+                .map(|c| c.name.clone())
+                .collect(),
+        }
+    }
+
+    /// Puts `record` in force in memory: the robot watch follows it.
+    fn put_calibration_in_force(&mut self, record: CalibrationRecord) -> Result<(), CoreError> {
+        if let Some(watch) = &self.options.robot_watch {
+            match record.transforms() {
+                Ok((world_from_base, flange_from_tool)) => match &mut self.robot {
+                    Some(r) => r.set_calibration(world_from_base, flange_from_tool),
+                    None => {
+                        self.robot = Some(RobotWatch::new(
+                            watch.clone(),
+                            world_from_base,
+                            flange_from_tool,
+                        )?)
+                    }
+                },
+                Err(e) => {
+                    self.log(
+                        LogLevel::Warn,
+                        format!("calibration {}: {e}; the robot is not watched", record.id),
+                    );
+                    self.robot = None;
+                }
+            }
+        }
+        self.calibration = Some(record);
+        Ok(())
+    }
+}
