@@ -409,7 +409,10 @@ pub fn run(
 }
 
 /// The clocks of the run loop: the monitor's (a recording's own timing, or the monotonic clock
-/// of a live camera) and the wall clock.
+/// of a live camera) and the wall clock. A rendered cell (`sim:`) keeps its frame clock
+/// (`index / fps`) unless it shows a live robot (the robot half's joint feed): then its frames
+/// follow the robot in real time, and the stillness rule's `settle_s` and the robot's holds
+/// must be measured on one clock, the monotonic one, however fast the frames are rendered.
 struct LoopClock {
     started: Instant,
     live: bool,
@@ -436,7 +439,8 @@ impl LoopClock {
         };
         LoopClock {
             started: Instant::now(),
-            live: config.camera.source().is_live(),
+            live: config.camera.source().is_live()
+                || (config.camera.is_sim() && config.robot.is_some()),
             fps: config.camera.fps(),
             recorded_s,
             monitor_s: 0.0,

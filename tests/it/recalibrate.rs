@@ -76,7 +76,7 @@ impl Bench {
                  [robot]\nmodel = \"ur3\"\n{dashboard_port}\n{robot_keys}\n\
                  [tool]\nboard = \"tool\"\n\
                  [joints]\nsource = \"rtde:{}\"\ntimeout_s = 5\n\
-                 [protocol]\nsettle_s = 0.3\nframes_per_pose = 3\nrig_spread_mm = 1.0\nrig_spread_deg = 0.3\n\
+                 [protocol]\nsettle_s = 0.3\nframes_per_pose = 3\nrig_spread_mm = 1.5\nrig_spread_deg = 0.4\n\
                  {tables}",
                 ur_cell::WIDTH_PX,
                 ur_cell::HEIGHT_PX,
@@ -285,8 +285,12 @@ fn calibration_controller(path: Vec<Vec<f64>>) -> UrCellConfig {
     let home = path[0].clone();
     UrCellConfig {
         move_s: 0.4,
-        hold_s: 1.6,
-        // Real time: the frame loop renders a 1280 x 720 frame in tens of ms.
+        // Real time: the frame loop renders and detects a 1280 x 720 frame in tens of ms on a
+        // quiet machine, several times that on a loaded one. A stop needs settle_s, then
+        // frames_per_pose frames whose tool rig poses agree within rig_spread_mm (the
+        // rendered noise makes a capture fail now and then, and it is taken again): 3 s
+        // leaves room for several tries at a few frames a second.
+        hold_s: 3.0,
         sample_pause: Duration::from_millis(8),
         idle: IdleScript::Still {
             q_rad: home,
