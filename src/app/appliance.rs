@@ -21,6 +21,7 @@ use crate::appliance::{
 use crate::mqtt::link::MqttLink;
 use crate::protocol::recalibration::Action as RecalibrationAction;
 use crate::publish::requests::CommandAuth;
+use crate::publish::Topics;
 use crate::store::calibration::CalibrationStore;
 use crate::store::outbox::{Outbox, OutboxError};
 use crate::store::versioned::{VersionedError, VersionedStore};
@@ -76,8 +77,9 @@ impl Appliance {
         let loaded_calibration = calibrations.load()?;
         let history = calibrations.history()?;
         let outbox = Outbox::open(&state_dir.join("outbox"))?;
-        let pending_events = outbox
-            .pending()?
+        let events_topic = Topics::new(&options.prefix, &options.device_id).events();
+        let (queued, quarantined) = outbox.pending(|topic| topic == events_topic)?;
+        let pending_events = queued
             .into_iter()
             .map(|q| PendingEvent {
                 seq: q.seq,
@@ -97,6 +99,7 @@ impl Appliance {
                 .map(|(version, c)| CalibrationSummary::of(*version, c))
                 .collect(),
             pending_events,
+            quarantined_events: quarantined,
             last_event_seq: outbox.last_seq(),
         };
         let core = ApplianceCore::new(options, auth, restored)?;

@@ -11,7 +11,7 @@
 //! the box in the `fault` state with the reason, and the source is opened again with backoff
 //! (1 s doubling to 30 s). A finite source that ends is the `fault` "source ended" (the box keeps
 //! its last states and keeps answering commands) unless `--exit-at-end`, which flushes every
-//! message and exits 0. SIGTERM and SIGINT publish `offline` and exit 0.
+//! message and exits 0. SIGTERM, SIGINT and SIGHUP publish `offline` and exit 0.
 //!
 //! Must not touch: the monitor's decisions, payload formats, rumqttc.
 
@@ -57,21 +57,35 @@ impl RunError {
     }
 }
 
+/// How long `--exit-at-end` waits for the broker to take every message.
+const EXIT_AT_END_FLUSH: Duration = Duration::from_secs(15);
+
 /// How the run ended.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunSummary {
     pub frames: u64,
     pub events: u64,
     pub ended: String,
+    /// Events the broker had not acknowledged when `--exit-at-end` stopped (they stay in the
+    /// outbox and go out at the next start); 0 otherwise.
+    pub unsent: usize,
 }
 
 impl std::fmt::Display for RunSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(
+        write!(
             f,
             "processed {} frames, {} events; {}",
             self.frames, self.events, self.ended
-        )
+        )?;
+        if self.unsent > 0 {
+            write!(
+                f,
+                "; {} event(s) not acknowledged by the broker, kept in the outbox",
+                self.unsent
+            )?;
+        }
+        writeln!(f)
     }
 }
 
@@ -507,6 +521,7 @@ pub fn run_with_controls(
     let mut clock = LoopClock::new(config);
     let mut stats = Stats::default();
     let mut events = 0u64;
+    let mut unsent = 0usize;
     let mut backoff = Backoff::new(Duration::from_secs(1), Duration::from_secs(30));
     tracing::info!(
         "cellwatch {} watching {} component(s) as {}",
@@ -567,7 +582,14 @@ pub fn run_with_controls(
                 Ok(Some(f)) => f,
                 Ok(None) => {
                     if exit_at_end {
-                        app.flush(Duration::from_secs(15), clock.now())?;
+                        if !app.flush(EXIT_AT_END_FLUSH, clock.now())? {
+                            unsent = app.core().outbox_len();
+                            tracing::warn!(
+                                "{unsent} event(s) not acknowledged by the broker within {} s; \
+                                 they stay in the outbox and go out at the next start",
+                                EXIT_AT_END_FLUSH.as_secs()
+                            );
+                        }
                         break 'outer "the source ended (--exit-at-end)".to_string();
                     }
                     tracing::warn!("the source ended; keeping the last states and serving commands until stopped");
@@ -665,5 +687,6 @@ pub fn run_with_controls(
         frames: stats.total_frames,
         events,
         ended,
+        unsent,
     })
 }

@@ -80,16 +80,19 @@ impl Service {
     }
 }
 
-/// Set once SIGTERM or SIGINT has arrived.
+/// Set once SIGTERM, SIGINT or SIGHUP has arrived: each is a clean stop (a hang-up is the
+/// terminal `run` was started from going away; cellwatch reads its config only at start, so
+/// there is nothing to reload).
 #[derive(Debug, Clone)]
 pub struct StopSignal(Arc<AtomicBool>);
 
 impl StopSignal {
-    /// Registers the handlers for SIGTERM and SIGINT.
+    /// Registers the handlers for SIGTERM, SIGINT and SIGHUP.
     pub fn install() -> std::io::Result<StopSignal> {
         let flag = Arc::new(AtomicBool::new(false));
         signal_hook::flag::register(signal_hook::consts::SIGTERM, flag.clone())?;
         signal_hook::flag::register(signal_hook::consts::SIGINT, flag.clone())?;
+        signal_hook::flag::register(signal_hook::consts::SIGHUP, flag.clone())?;
         Ok(StopSignal(flag))
     }
 

@@ -133,6 +133,8 @@ pub struct Restored {
     pub skipped_calibrations: Vec<String>,
     /// Events of an earlier run not yet acknowledged, oldest first.
     pub pending_events: Vec<PendingEvent>,
+    /// Files of the outbox that were not queued events, moved aside, and why.
+    pub quarantined_events: Vec<String>,
     /// The last event number ever issued (the outbox keeps it), so ids keep growing.
     pub last_event_seq: u64,
 }
@@ -209,6 +211,9 @@ impl ApplianceCore {
     ) -> Result<ApplianceCore, CoreError> {
         let mut effects = Vec::new();
         let mut log = |level, line: String| effects.push(Effect::Log(level, line));
+        for q in &restored.quarantined_events {
+            log(LogLevel::Warn, format!("outbox: {q}"));
+        }
         for s in &restored.skipped_layouts {
             log(
                 LogLevel::Warn,

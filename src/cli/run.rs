@@ -53,5 +53,9 @@ pub fn run(args: &RunArgs) -> Result<Outcome, CliError> {
     let stop = StopSignal::install()
         .map_err(|e| CliError::Failed(format!("cannot install the signal handlers: {e}")))?;
     let summary = run::run(&config, args.exit_at_end, &stop)?;
+    if summary.unsent > 0 {
+        // A script that waits for `--exit-at-end` must not take it for delivered.
+        return Err(CliError::Failed(summary.to_string().trim_end().to_string()));
+    }
     Ok(Outcome::success(summary.to_string()))
 }

@@ -27,6 +27,10 @@ pub(super) struct RawMqtt {
     pub(super) discovery_prefix: Option<String>,
 }
 
+/// Longest `[mqtt] prefix`, bytes: far below MQTT's 65535-byte topics, so every topic of the
+/// box (prefix, device id of at most 64 bytes, the longest suffix) fits.
+pub const MAX_PREFIX_BYTES: usize = 1024;
+
 /// A validated `[mqtt]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MqttConfig {
@@ -58,13 +62,36 @@ pub(super) fn mqtt(
         None => "cellwatch".to_string(),
         Some(p) => {
             let v = p.get_ref();
-            if v.is_empty() || v.contains(['+', '#']) || v.starts_with('/') || v.ends_with('/') {
+            let problem = if v.is_empty()
+                || v.contains(['+', '#'])
+                || v.starts_with('/')
+                || v.ends_with('/')
+            {
+                Some("a topic prefix without wildcards (+ #) or leading/trailing '/'".to_string())
+            } else if v.chars().any(char::is_control) {
+                // A NUL is malformed UTF-8 to MQTT: the broker would drop every connection.
+                Some("holds a control character (NUL, a line break...): MQTT topics cannot".into())
+            } else if v.len() > MAX_PREFIX_BYTES {
+                Some(format!(
+                    "is {} bytes: give at most {MAX_PREFIX_BYTES} (a topic is at most 65535 \
+                     bytes, prefix, device id and the rest)",
+                    v.len()
+                ))
+            } else {
+                None
+            };
+            if let Some(problem) = problem {
+                let shown: String = v
+                    .chars()
+                    .take(40)
+                    .collect::<String>()
+                    .escape_debug()
+                    .to_string();
+                let more = if v.chars().count() > 40 { "..." } else { "" };
                 return Err(cfg.key_error_at(
                     "[mqtt] prefix",
                     p.span().start,
-                    format!(
-                        "\"{v}\": a topic prefix without wildcards (+ #) or leading/trailing '/'"
-                    ),
+                    format!("\"{shown}{more}\": {problem}"),
                 ));
             }
             v.clone()
@@ -72,15 +99,16 @@ pub(super) fn mqtt(
     };
     let existing = |key: &str, v: &Spanned<String>| {
         let p = cfg.resolve(v.get_ref());
-        if p.is_file() {
-            Ok(p)
-        } else {
-            Err(cfg.key_error_at(
-                key,
-                v.span().start,
-                format!("{}: no such file", p.display()),
-            ))
-        }
+        let problem = match std::fs::metadata(&p) {
+            Ok(meta) if meta.is_file() => return Ok(p),
+            Ok(meta) => format!(
+                "is {}, not a file",
+                crate::store::atomic_file::describe_file_type(meta.file_type())
+            ),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => "no such file".into(),
+            Err(e) => e.to_string(),
+        };
+        Err(cfg.key_error_at(key, v.span().start, format!("{}: {problem}", p.display())))
     };
     let command_key_file = m
         .command_key_file

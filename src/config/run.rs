@@ -494,6 +494,13 @@ pub(crate) mod tests {
             .to_string()
     }
 
+    /// [`err`] in a directory of its own (tests run in parallel, each writes its rigs file).
+    fn err_in(text: &str) -> String {
+        RunConfig::from_toml_str(text, &dir_named("-prefix").join("run.toml"))
+            .unwrap_err()
+            .to_string()
+    }
+
     #[test]
     fn a_good_config_resolves_and_every_bad_key_is_named() {
         let c = RunConfig::from_toml_str(GOOD, &dir().join("run.toml")).unwrap();
@@ -536,5 +543,53 @@ pub(crate) mod tests {
             .unwrap()
             .mqtt
             .is_none());
+    }
+
+    /// What `check-config` passed and the run then failed on (issue 17, defect 10): a NUL or
+    /// a line break in the prefix (the broker drops malformed UTF-8 topics), a prefix longer
+    /// than a topic can be, and a password file that is a device.
+    #[test]
+    fn the_prefix_and_the_password_file_are_checked_before_the_run() {
+        for (prefix, says) in [
+            ("plant\\u0000a", "control character"),
+            ("plant\\na", "control character"),
+        ] {
+            let e = err_in(&format!("{GOOD}prefix = \"{prefix}\"\n"));
+            assert!(
+                e.contains("[mqtt] prefix") && e.contains(says),
+                "{prefix}: {e}"
+            );
+        }
+        let long = "p".repeat(70_000);
+        let e = err_in(&format!("{GOOD}prefix = \"{long}\"\n"));
+        assert!(
+            e.contains("70000 bytes") && e.contains("at most 1024"),
+            "{}",
+            &e[..200.min(e.len())]
+        );
+        assert!(
+            e.len() < 400,
+            "the error does not repeat the whole prefix: {} bytes",
+            e.len()
+        );
+        let ok = RunConfig::from_toml_str(
+            &format!("{GOOD}prefix = \"plant/line-3\"\n"),
+            &dir_named("-prefix").join("run.toml"),
+        )
+        .unwrap();
+        assert_eq!(ok.mqtt.unwrap().prefix, "plant/line-3");
+        let e = err_in(&format!(
+            "{GOOD}username = \"u\"\npassword_file = \"/dev/zero\"\n"
+        ));
+        assert!(
+            e.contains("[mqtt] password_file")
+                && e.contains("a device node")
+                && !e.contains("no such file"),
+            "{e}"
+        );
+        let e = err_in(&format!(
+            "{GOOD}username = \"u\"\npassword_file = \"missing.pw\"\n"
+        ));
+        assert!(e.contains("no such file"), "{e}");
     }
 }

@@ -122,8 +122,15 @@ pub enum LinkError {
     Stopped { url: String },
 }
 
-/// Largest MQTT packet sent or received, bytes (mosquitto's default limit is 256 MiB).
+/// Largest MQTT packet sent, bytes (mosquitto's default limit is 256 MiB).
 pub const MAX_PACKET_BYTES: usize = 256 * 1024;
+/// Largest MQTT packet received, bytes. A larger one makes the client drop the connection
+/// before anything can look at it, so anyone allowed to write `request/#` could keep the box
+/// off the broker with one retained oversized message: the limit is far above any request
+/// (`publish::requests::MAX_REQUEST_BYTES`, refused with an error response above that) and
+/// still bounds the memory one message takes. A broker's `message_size_limit` below it keeps
+/// such messages away altogether.
+pub const MAX_INCOMING_PACKET_BYTES: usize = 64 * 1024 * 1024;
 
 /// A running link (see the module docs).
 pub struct MqttLink {
@@ -167,7 +174,7 @@ impl MqttLink {
         mqtt.set_clean_session(true);
         // rumqttc's default is 10 kB, and a calibration with its advice is more: a larger
         // publish would drop the connection (and be sent again, forever).
-        mqtt.set_max_packet_size(MAX_PACKET_BYTES, MAX_PACKET_BYTES);
+        mqtt.set_max_packet_size(MAX_INCOMING_PACKET_BYTES, MAX_PACKET_BYTES);
         if let Some((user, pass)) = &opts.credentials {
             mqtt.set_credentials(user.clone(), pass.clone());
         }

@@ -46,6 +46,29 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutboxError + '_ {
     }
 }
 
+/// Where files that are not queued messages are moved, inside the outbox directory.
+pub const QUARANTINE_DIR: &str = "quarantine";
+
+/// The topic and payload of one outbox file, or why it is not one.
+fn parse_message(
+    path: &Path,
+    topic_ok: &impl Fn(&str) -> bool,
+) -> Result<(String, Vec<u8>), String> {
+    let bytes = crate::store::read_file::read_bytes(path).map_err(|e| e.to_string())?;
+    let nl = bytes
+        .iter()
+        .position(|&b| b == b'\n')
+        .ok_or("no topic line")?;
+    let topic = std::str::from_utf8(&bytes[..nl]).map_err(|_| "the topic is not UTF-8")?;
+    if !topic_ok(topic) {
+        return Err(format!(
+            "the topic \"{}\" is not this box's events topic",
+            topic.escape_debug()
+        ));
+    }
+    Ok((topic.to_string(), bytes[nl + 1..].to_vec()))
+}
+
 impl Outbox {
     /// Opens (creating) the outbox in `dir`.
     pub fn open(dir: &Path) -> Result<Outbox, OutboxError> {
@@ -103,27 +126,61 @@ impl Outbox {
         write_atomically(&path, &bytes).map_err(io(&path))
     }
 
-    /// Every queued message, oldest first. A file that cannot be read or has no topic line is
-    /// skipped (it is reported by `unreadable`).
-    pub fn pending(&self) -> Result<Vec<Queued>, OutboxError> {
+    /// Every queued message, oldest first. A file that is not one — it cannot be read, has no
+    /// topic line, or names a topic `topic_ok` refuses (the outbox holds only the box's own
+    /// events) — and any other file in the directory but `seq` are moved aside into
+    /// `quarantine/` so they can neither block the queue nor be published; the second list
+    /// says what was moved and why.
+    pub fn pending(
+        &self,
+        topic_ok: impl Fn(&str) -> bool,
+    ) -> Result<(Vec<Queued>, Vec<String>), OutboxError> {
         let mut out = Vec::new();
-        for seq in self.sequence_numbers()? {
-            let Ok(bytes) = std::fs::read(self.path_of(seq)) else {
+        let mut moved = Vec::new();
+        for entry in std::fs::read_dir(&self.dir).map_err(io(&self.dir))? {
+            let entry = entry.map_err(io(&self.dir))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name == "seq" || name == QUARANTINE_DIR {
                 continue;
+            }
+            let seq = name
+                .strip_suffix(".msg")
+                .filter(|n| n.len() == 12)
+                .and_then(|n| n.parse::<u64>().ok());
+            let problem = match seq {
+                None => Some("not an outbox file (NNNNNNNNNNNN.msg)".to_string()),
+                Some(seq) => match parse_message(&entry.path(), &topic_ok) {
+                    Ok((topic, payload)) => {
+                        out.push(Queued {
+                            seq,
+                            topic,
+                            payload,
+                        });
+                        None
+                    }
+                    Err(why) => Some(why),
+                },
             };
-            let Some(nl) = bytes.iter().position(|&b| b == b'\n') else {
-                continue;
-            };
-            let Ok(topic) = std::str::from_utf8(&bytes[..nl]) else {
-                continue;
-            };
-            out.push(Queued {
-                seq,
-                topic: topic.to_string(),
-                payload: bytes[nl + 1..].to_vec(),
-            });
+            if let Some(why) = problem {
+                moved.push(self.quarantine(&entry.path(), &name, &why)?);
+            }
         }
-        Ok(out)
+        out.sort_unstable_by_key(|q| q.seq);
+        Ok((out, moved))
+    }
+
+    /// Moves `path` into `quarantine/`; says what and why.
+    fn quarantine(&self, path: &Path, name: &str, why: &str) -> Result<String, OutboxError> {
+        let dir = self.dir.join(QUARANTINE_DIR);
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        let to = dir.join(name);
+        std::fs::rename(path, &to).map_err(io(path))?;
+        sync_dir(&self.dir).map_err(io(&self.dir))?;
+        Ok(format!(
+            "{}: {why}; moved to {}",
+            path.display(),
+            to.display()
+        ))
     }
 
     /// Removes a message the broker acknowledged.
@@ -170,7 +227,8 @@ mod tests {
         o.ack(2).unwrap();
         drop(o);
         let mut o = Outbox::open(&dir).unwrap();
-        let p = o.pending().unwrap();
+        let (p, moved) = o.pending(|_| true).unwrap();
+        assert!(moved.is_empty());
         assert_eq!(p.iter().map(|q| q.seq).collect::<Vec<_>>(), vec![1, 3]);
         assert_eq!(p[1].payload, b"{\"n\":2}");
         assert_eq!(p[0].topic, "cellwatch/a/events");
@@ -181,5 +239,46 @@ mod tests {
         let o = Outbox::open(&dir).unwrap();
         assert_eq!(o.last_seq(), 3);
         assert!(o.is_empty().unwrap());
+    }
+
+    #[test]
+    fn files_that_are_not_queued_events_are_moved_aside_and_the_queue_goes_on() {
+        let dir = scratch("quarantine");
+        let mut o = Outbox::open(&dir).unwrap();
+        o.push(1, "cellwatch/a/events", b"{\"id\":1}").unwrap();
+        o.push(3, "cellwatch/a/events", b"{\"id\":3}").unwrap();
+        std::fs::write(dir.join("000000000002.msg"), b"#\nx").unwrap();
+        std::fs::write(dir.join("000000000004.msg"), b"no topic line").unwrap();
+        std::fs::write(dir.join("000000000005.msg"), b"other/box/events\n{}").unwrap();
+        std::fs::write(dir.join("junk"), b"junk").unwrap();
+        let own = |t: &str| t == "cellwatch/a/events";
+        let (queued, moved) = o.pending(own).unwrap();
+        let seqs: Vec<u64> = queued.iter().map(|q| q.seq).collect();
+        assert_eq!(seqs, [1, 3]);
+        assert_eq!(moved.len(), 4, "{moved:?}");
+        assert!(moved
+            .iter()
+            .any(|m| m.contains("junk") && m.contains("not an outbox file")));
+        assert!(moved
+            .iter()
+            .any(|m| m.contains("000000000004.msg") && m.contains("no topic line")));
+        assert!(moved
+            .iter()
+            .any(|m| m.contains("000000000005.msg") && m.contains("not this box's events topic")));
+        for name in [
+            "junk",
+            "000000000002.msg",
+            "000000000004.msg",
+            "000000000005.msg",
+        ] {
+            assert!(dir.join(QUARANTINE_DIR).join(name).is_file(), "{name}");
+            assert!(!dir.join(name).exists(), "{name}");
+        }
+        // Nothing is moved twice; the queue reads the same after a reopen.
+        let o = Outbox::open(&dir).unwrap();
+        let (queued, moved) = o.pending(own).unwrap();
+        assert_eq!(queued.len(), 2);
+        assert!(moved.is_empty(), "{moved:?}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

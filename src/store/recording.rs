@@ -16,7 +16,8 @@ pub fn read_timestamps(dir: &Path) -> Result<Option<Vec<f64>>, String> {
     if !path.exists() {
         return Ok(None);
     }
-    let text = super::read_file::read_text(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let text =
+        super::read_file::read_text(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut times = Vec::new();
     for (i, line) in text.lines().enumerate().skip(1) {
         let bad = |what: &str| format!("{}:{}: {what}", path.display(), i + 1);

@@ -493,8 +493,9 @@ fn the_button_acknowledges_and_recalibrates_and_the_led_says_so() {
     // The events went to the outbox on disk: acknowledged, then recalibrated.
     let outbox = cellwatch::store::outbox::Outbox::open(&state.join("outbox")).unwrap();
     let types: Vec<String> = outbox
-        .pending()
+        .pending(|_| true)
         .unwrap()
+        .0
         .iter()
         .map(|q| {
             let e: serde_json::Value = serde_json::from_slice(&q.payload).unwrap();

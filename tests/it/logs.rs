@@ -31,6 +31,17 @@ fn write_faulty_cell(dir: &Path) {
 
 /// Runs the box until its log holds a camera fault, stops it (SIGTERM), returns the log.
 fn log_of_run(dir: &Path, name: &str, extra: &[&str], journal: bool) -> String {
+    log_of_run_stopped_by(dir, name, extra, journal, "-TERM")
+}
+
+/// [`log_of_run`], stopped by `signal` (a `kill` option); the stop must be clean (exit 0).
+fn log_of_run_stopped_by(
+    dir: &Path,
+    name: &str,
+    extra: &[&str],
+    journal: bool,
+    signal: &str,
+) -> String {
     let path = dir.join(name);
     let file = std::fs::File::create(&path).unwrap();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cellwatch"));
@@ -56,7 +67,7 @@ fn log_of_run(dir: &Path, name: &str, extra: &[&str], journal: bool) -> String {
         std::thread::sleep(Duration::from_millis(20));
     }
     Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
+        .args([signal, &child.id().to_string()])
         .status()
         .unwrap();
     let status = child.wait().unwrap();
@@ -130,4 +141,14 @@ fn log_level_warn_keeps_the_faults_only() {
         err.contains("RUST_LOG") && err.contains("--log-level"),
         "{err}"
     );
+}
+
+/// A hang-up (the terminal `cellwatch run` was started from closed, `systemctl kill -s HUP`)
+/// is a clean stop like SIGTERM: offline published, exit 0, said in the log.
+#[test]
+fn sighup_is_a_clean_stop() {
+    let dir = scratch_dir("logs_hup");
+    write_faulty_cell(&dir);
+    let log = log_of_run_stopped_by(&dir, "hup.log", &[], false, "-HUP");
+    assert!(log.contains("stopped: stopped by a signal"), "{log}");
 }

@@ -362,3 +362,107 @@ fn the_configured_calibration_goes_into_force_once_per_file_content() {
         "{e}"
     );
 }
+
+/// `--exit-at-end` against a broker that never answers (a listener that accepts and sends no
+/// CONNACK): the events stay in the outbox and the exit says so (status 1), instead of exit 0
+/// as if they had been delivered (issue 17, defect 9).
+#[test]
+fn exit_at_end_with_events_unsent_is_a_failure_that_says_how_many() {
+    let silent = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = silent.local_addr().unwrap().port();
+    // Accept and hold every connection, never answering.
+    std::thread::spawn(move || {
+        let mut held = Vec::new();
+        for stream in silent.incoming().flatten() {
+            held.push(stream);
+        }
+    });
+    let dir = scratch_dir("run_unsent");
+    write_cell(&dir, port, Some(3.0));
+    let out = Command::new(env!("CARGO_BIN_EXE_cellwatch"))
+        .args(["run", "--exit-at-end", "--config"])
+        .arg(dir.join("run.toml"))
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{log}");
+    assert!(log.contains("not acknowledged by the broker"), "{log}");
+    let outbox = std::fs::read_dir(dir.join("state/outbox"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "msg"))
+        })
+        .count();
+    assert!(
+        outbox >= 2,
+        "the events are kept: {outbox} in the outbox\n{log}"
+    );
+    assert!(
+        log.contains(&format!("{outbox} event(s) not acknowledged")),
+        "{log}"
+    );
+}
+
+/// An oversized request (1 MiB on `request/status`, retained) is refused with an error
+/// response and the link stays up; it used to exceed the client's packet limit and drop the
+/// connection every 0.6 s while the message stayed retained (issue 17, defect 3).
+#[test]
+fn an_oversized_request_is_refused_and_the_link_stays_up() {
+    let broker = Broker::start("run_oversized");
+    let dir = scratch_dir("run_oversized");
+    write_cell(&dir, broker.port, None);
+    let sub = Subscriber::start(broker.port, "cellwatch/t-cell/#");
+    let _child = start(&dir, false);
+    assert!(sub
+        .wait_for(
+            |r| r.topic.ends_with("/available") && r.payload == "online",
+            Duration::from_secs(30)
+        )
+        .is_some());
+    let big = dir.join("big.json");
+    std::fs::write(
+        &big,
+        format!(
+            "{{\"request_id\":\"big\",\"pad\":\"{}\"}}",
+            "x".repeat(1 << 20)
+        ),
+    )
+    .unwrap();
+    let status = Command::new("mosquitto_pub")
+        .args(["-p", &broker.port.to_string(), "-q", "1", "-r"])
+        .args(["-t", "cellwatch/t-cell/request/status", "-f"])
+        .arg(&big)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let response = sub
+        .wait_for(
+            |r| r.topic == "cellwatch/t-cell/response/status",
+            Duration::from_secs(20),
+        )
+        .expect("an error response to the oversized request");
+    assert!(response.payload.contains("bytes"), "{}", response.payload);
+    // Still connected: a normal request is answered, and the box came online only once.
+    Command::new("mosquitto_pub")
+        .args(["-p", &broker.port.to_string(), "-q", "1"])
+        .args(["-t", "cellwatch/t-cell/request/status"])
+        .args(["-m", "{\"request_id\":\"small\"}"])
+        .status()
+        .unwrap();
+    assert!(sub
+        .wait_for(
+            |r| r.topic == "cellwatch/t-cell/response/status" && r.payload.contains("small"),
+            Duration::from_secs(20)
+        )
+        .is_some());
+    let online = sub
+        .messages()
+        .iter()
+        .filter(|r| r.topic.ends_with("/available") && r.payload == "online")
+        .count();
+    assert_eq!(online, 1, "the link dropped and came back");
+    let log = std::fs::read_to_string(dir.join(format!("run-{}.log", std::process::id())))
+        .unwrap_or_default();
+    assert!(!log.contains("reconnecting"), "{log}");
+}
