@@ -213,13 +213,13 @@ mod tests {
     #[test]
     fn the_flag_wins_over_rust_log_and_a_bad_rust_log_names_the_fix() {
         let f = log_filter(Some(LogLevel::Warn), Some("trace")).unwrap();
-        assert_eq!(directives(f), ["rumqttd=warn", "warn"]);
+        assert_eq!(directives(f), ["warn"]);
         let f = log_filter(Some(LogLevel::Debug), None).unwrap();
         assert_eq!(directives(f), ["debug"]);
         let f = log_filter(None, Some("debug")).unwrap();
         assert_eq!(directives(f), ["debug"]);
         let f = log_filter(None, None).unwrap();
-        assert_eq!(directives(f), ["info", "rumqttd=warn"]);
+        assert_eq!(directives(f), ["info"]);
         let e = log_filter(None, Some("cellwatch=loud")).unwrap_err();
         assert!(e.contains("RUST_LOG") && e.contains("--log-level"), "{e}");
     }
