@@ -4,8 +4,10 @@
 //!
 //! Exit status: 0 success; 1 the input was fine but the job failed (an identification that did
 //! not converge: its result is still printed); 2 bad input (a flag, a file: the message names
-//! it); 3 output could not be written (stdout, an output file, a report, a session). When a run
-//! fails for several reasons, the highest status wins.
+//! it); 3 output could not be written (stdout, an output file, a report, a session); 4 the
+//! machine is in the way and a later try may succeed (`run`: a read-only or full state
+//! directory; systemd restarts it, unlike 2). When a run fails for several reasons, the
+//! highest status wins.
 //!
 //! The output goes to stdout whole, before any error message goes to stderr. A failed write
 //! to stdout is an error (status 3, the message names stdout), except a closed pipe
@@ -68,6 +70,7 @@ fn exit_status(kind: ErrorKind) -> u8 {
         ErrorKind::Failed => 1,
         ErrorKind::BadInput => 2,
         ErrorKind::Output => 3,
+        ErrorKind::Environment => 4,
     }
 }
 

@@ -23,11 +23,14 @@ use crate::protocol::recalibration::Action as RecalibrationAction;
 use crate::publish::requests::CommandAuth;
 use crate::publish::Topics;
 use crate::store::calibration::CalibrationStore;
-use crate::store::outbox::{Outbox, OutboxError};
+use crate::store::outbox::{EpochNote, Outbox, OutboxError};
+use crate::store::seen_requests::SeenRequestsFile;
 use crate::store::versioned::{VersionedError, VersionedStore};
 
 /// Layout versions kept.
 const KEEP_LAYOUT_VERSIONS: usize = 50;
+/// Link events handed to the core per [`Appliance::service_link`].
+pub const LINK_EVENTS_PER_SERVICE: usize = 256;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ApplianceError {
@@ -47,6 +50,7 @@ pub struct Appliance {
     outbox: Outbox,
     layouts: VersionedStore,
     calibrations: CalibrationStore,
+    seen_requests: SeenRequestsFile,
     /// The recalibration's robot actions, until the robot room takes them.
     robot_actions: Vec<RecalibrationAction>,
     /// The effects being carried out (its buffer is reused).
@@ -87,6 +91,13 @@ impl Appliance {
                 payload: q.payload,
             })
             .collect();
+        let seen_requests = SeenRequestsFile::in_state_dir(state_dir);
+        // Only a box that checks signatures needs the list.
+        let (seen, seen_lost) = match auth.as_ref().map(|_| seen_requests.load()) {
+            None => (Vec::new(), None),
+            Some(Ok(seen)) => (seen, None),
+            Some(Err(why)) => (Vec::new(), Some((why, unix_now_s()))),
+        };
         let skipped =
             |s: &crate::store::versioned::Skipped| format!("{}: {}", s.path.display(), s.reason);
         let restored = Restored {
@@ -101,6 +112,16 @@ impl Appliance {
             pending_events,
             quarantined_events: quarantined,
             last_event_seq: outbox.last_seq(),
+            event_epoch: outbox.epoch().to_string(),
+            epoch_note: outbox.epoch_note().map(|(kind, note)| {
+                let level = match kind {
+                    EpochNote::New => LogLevel::Info,
+                    EpochNote::CounterLost => LogLevel::Warn,
+                };
+                (level, note.clone())
+            }),
+            seen_requests: seen,
+            seen_requests_lost: seen_lost,
         };
         let core = ApplianceCore::new(options, auth, restored)?;
         let mut app = Appliance {
@@ -109,6 +130,7 @@ impl Appliance {
             outbox,
             layouts,
             calibrations,
+            seen_requests,
             robot_actions: Vec::new(),
             batch: Vec::new(),
         };
@@ -174,7 +196,7 @@ impl Appliance {
                 payload,
             } => match self.outbox.push(seq, &topic, &payload) {
                 Ok(()) => self.core.store_ok(StoreKind::Outbox),
-                Err(e) => self.core.store_failed(StoreKind::Outbox, e.to_string()),
+                Err(e) => self.core.event_not_stored(seq, e.to_string()),
             },
             Effect::RemoveEvent { seq } => {
                 if let Err(e) = self.outbox.ack(seq) {
@@ -203,15 +225,24 @@ impl Appliance {
                     log(LogLevel::Error, &e.to_string());
                 }
             }
+            Effect::StoreSeenRequests(seen) => match self.seen_requests.store(&seen) {
+                Ok(()) => self.core.store_ok(StoreKind::SeenRequests),
+                Err(e) => self.core.store_failed(StoreKind::SeenRequests, e),
+            },
             Effect::Robot(action) => self.robot_actions.push(action),
             Effect::Log(level, line) => log(level, &line),
         }
     }
 
-    /// Polls the link for up to `timeout` and hands what arrived to the core.
+    /// Polls the link for up to `timeout` and hands what arrived to the core, at most
+    /// [`LINK_EVENTS_PER_SERVICE`] events: the rest wait for the next call, so a flood of
+    /// messages never holds up the frame loop (nor its watchdog).
     pub fn service_link(&mut self, timeout: Duration, now: Now) -> Result<(), ApplianceError> {
         let mut wait = timeout;
-        while let Some(event) = self.link.as_ref().and_then(|l| l.poll(wait)) {
+        for _ in 0..LINK_EVENTS_PER_SERVICE {
+            let Some(event) = self.link.as_ref().and_then(|l| l.poll(wait)) else {
+                break;
+            };
             if event == crate::appliance::LinkEvent::Connected {
                 if let Some(link) = &self.link {
                     log(LogLevel::Info, &format!("connected to {}", link.url()));
@@ -247,6 +278,12 @@ impl Appliance {
             link.stop(Duration::from_secs(2));
         }
     }
+}
+
+fn unix_now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 fn log(level: LogLevel, line: &str) {

@@ -35,6 +35,8 @@ use crate::protocol::recalibration::RecalibrationOptions;
 use crate::publish::requests::CommandAuth;
 use crate::publish::{rfc3339, LatencyMs, StatsPayload};
 use crate::store::calibration::CalibrationRecord;
+use crate::store::outbox::OutboxError;
+use crate::store::versioned::VersionedError;
 use crate::time::Backoff;
 use crate::vision::tracking::marker_contrast;
 use crate::vision::uncertainty::position_sigma_mm;
@@ -46,6 +48,10 @@ pub enum RunError {
     Appliance(#[from] ApplianceError),
     #[error("{0}")]
     Setup(String),
+    /// The machine is in the way (a read-only or full state directory): a later start may
+    /// succeed.
+    #[error("{0}")]
+    Environment(String),
     #[error(transparent)]
     Vision(#[from] VisionError),
 }
@@ -54,6 +60,31 @@ impl RunError {
     /// Whether the error is the user's input (exit status 2) rather than a failure.
     pub fn is_input_error(&self) -> bool {
         matches!(self, RunError::Setup(_) | RunError::Vision(_))
+    }
+
+    /// Whether the error is the machine's and may pass (exit status 4, restarted).
+    pub fn is_environment_fault(&self) -> bool {
+        use crate::store::is_environment_fault as env;
+        match self {
+            RunError::Environment(_) => true,
+            RunError::Appliance(ApplianceError::Outbox(OutboxError::Io { source, .. })) => {
+                env(source)
+            }
+            RunError::Appliance(ApplianceError::Store(VersionedError::Io { source, .. })) => {
+                env(source)
+            }
+            _ => false,
+        }
+    }
+}
+
+/// A state directory that cannot be made or locked: the machine's fault when the file system
+/// is read-only or full, else the setup's.
+fn state_dir_error(e: &std::io::Error, message: String) -> RunError {
+    if crate::store::is_environment_fault(e) {
+        RunError::Environment(message)
+    } else {
+        RunError::Setup(message)
     }
 }
 
@@ -277,6 +308,10 @@ pub fn appliance_options(config: &RunConfig) -> ApplianceOptions {
             },
         },
         outbox_capacity: DEFAULT_OUTBOX_CAPACITY,
+        client_id: config.mqtt.as_ref().map_or_else(
+            || format!("cellwatch-{}", config.device_id),
+            |m| m.client_id.clone(),
+        ),
     }
 }
 
@@ -497,10 +532,16 @@ pub fn run_with_controls(
     stop: &StopSignal,
     controls: Option<Controls>,
 ) -> Result<RunSummary, RunError> {
-    std::fs::create_dir_all(&config.state_dir)
-        .map_err(|e| RunError::Setup(format!("state_dir {}: {e}", config.state_dir.display())))?;
-    let _lock = crate::store::lock::DirLock::acquire(&config.state_dir, "run")
-        .map_err(|e| RunError::Setup(e.to_string()))?;
+    std::fs::create_dir_all(&config.state_dir).map_err(|e| {
+        state_dir_error(&e, format!("state_dir {}: {e}", config.state_dir.display()))
+    })?;
+    let _lock =
+        crate::store::lock::DirLock::acquire(&config.state_dir, "run").map_err(|e| match &e {
+            crate::store::lock::LockError::Io { source, .. } => {
+                state_dir_error(source, e.to_string())
+            }
+            _ => RunError::Setup(e.to_string()),
+        })?;
     let (link, auth) = match link_options(config)? {
         None => (None, None),
         Some((opts, auth)) => {

@@ -7,6 +7,7 @@
 use super::layout::StoredLayout;
 use crate::calibrate::record::CalibrationRecord;
 use crate::protocol::recalibration::Action as RecalibrationAction;
+use crate::publish::requests::SeenRequest;
 
 /// MQTT quality of service of a publish.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -35,6 +36,8 @@ pub enum StoreKind {
     Layout,
     /// The calibrations (`STATE_DIR/calibration`).
     Calibration,
+    /// The signed requests seen lately (`STATE_DIR/requests-seen.json`).
+    SeenRequests,
 }
 
 impl StoreKind {
@@ -43,6 +46,7 @@ impl StoreKind {
             StoreKind::Outbox => "the outbox",
             StoreKind::Layout => "the reference layout",
             StoreKind::Calibration => "the calibration store",
+            StoreKind::SeenRequests => "the list of seen requests",
         }
     }
 }
@@ -81,6 +85,9 @@ pub enum Effect {
     /// Store a calibration as the one in force; the shell answers with
     /// [`super::ApplianceCore::calibration_stored`].
     StoreCalibration(CalibrationRecord),
+    /// Replace the list of signed requests seen lately (durable before the request acts, so
+    /// a restart does not reopen the replay window).
+    StoreSeenRequests(Vec<SeenRequest>),
     /// A robot action of a field recalibration (program, recording, solve), for the robot room.
     Robot(RecalibrationAction),
     /// A line for the log.

@@ -3,8 +3,9 @@
 //! stores it in the outbox first, then it is published) and kept until the broker has it. Also
 //! the reference layout written when it changes, and what the LED shows.
 //!
-//! Event ids are `<device_id>-<seq>`: `seq` only grows over the box's life (the outbox keeps
-//! the last one issued).
+//! Event ids are `<device_id>-<epoch>-<seq>`: `seq` only grows (the outbox keeps the last one
+//! issued), and the epoch is new whenever the counter could have started again (a new state
+//! directory, a lost counter), so no id is issued twice over the box's life.
 //!
 //! Must not touch: pixels, files.
 
@@ -40,6 +41,9 @@ impl ApplianceCore {
     /// One processed frame: its view (each component's and the world rig's usable pose).
     pub fn on_frame(&mut self, now: Now, view: &View) -> Result<StepReport, CoreError> {
         self.now = now;
+        self.request_guard.frame_seen();
+        self.check_connection_held(now.unix_s);
+        self.retry_stores();
         let camera_ref_before = self.monitor.has_camera_reference();
         let events = self.monitor.step(now.monitor_s, view);
         // The layout is stored before the events go out: whoever saw `reference_established`
@@ -200,7 +204,10 @@ impl ApplianceCore {
     pub(super) fn emit(&mut self, payload_for: impl FnOnce(String) -> EventPayload) {
         self.last_seq += 1;
         let seq = self.last_seq;
-        let payload = payload_for(format!("{}-{seq}", self.options.device_id));
+        let payload = payload_for(format!(
+            "{}-{}-{seq}",
+            self.options.device_id, self.event_epoch
+        ));
         let bytes = serde_json::to_vec(&payload).expect("payload types serialise");
         let topic = self.topics.events();
         if self.pending.len() >= self.options.outbox_capacity.max(1) {
@@ -263,6 +270,7 @@ impl ApplianceCore {
 
     /// The monitor's layout as a new stored version, with `reason`.
     pub(super) fn store_layout(&mut self, reason: &str) {
+        self.last_layout_reason = reason.to_string();
         let layout = self.monitor.layout();
         let stored = StoredLayout {
             reason: reason.to_string(),

@@ -3,6 +3,11 @@
 //! (publishes are reported sent in submission order, with their packet id; an acknowledgement
 //! names the packet id), and everything retained, published again after each (re)connect.
 //!
+//! A broker that closes the connection right after accepting it, again and again, is most
+//! often telling that another client connected with the same client id (two boxes with one
+//! `device_id`: each connect throws the other out). [`LinkWatch`] counts such short
+//! connections and says so in the log and in `…/state` until a connection holds.
+//!
 //! Must not touch: rumqttc, sockets.
 
 use super::{ApplianceCore, CoreError, Effect, LogLevel, Now, Publish, Qos};
@@ -29,16 +34,54 @@ pub enum LinkEvent {
     },
 }
 
+/// A connection closed within this long after CONNACK is a short one, s.
+const SHORT_CONNECTION_S: f64 = 3.0;
+/// Short connections in a row before the box says the client id clashes.
+const SHORT_CONNECTIONS_FOR_CLASH: u32 = 3;
+
+/// Short connections in a row, and the fault they amount to (see the module docs).
+#[derive(Debug, Clone, Default)]
+pub(super) struct LinkWatch {
+    connected_unix_s: Option<f64>,
+    short_in_a_row: u32,
+    fault: Option<String>,
+}
+
+impl LinkWatch {
+    pub(super) fn fault(&self) -> Option<&str> {
+        self.fault.as_deref()
+    }
+}
+
 impl ApplianceCore {
+    /// A connection that has held [`SHORT_CONNECTION_S`] ends a client-id fault.
+    pub(super) fn check_connection_held(&mut self, unix_s: f64) {
+        let held = self
+            .link_watch
+            .connected_unix_s
+            .is_some_and(|t| unix_s - t >= SHORT_CONNECTION_S);
+        if held {
+            self.link_watch.short_in_a_row = 0;
+            if self.link_watch.fault.take().is_some() {
+                self.log(LogLevel::Info, "MQTT: the connection holds again".into());
+                self.state_changed();
+            }
+        }
+    }
+
     /// What the link reported.
     pub fn on_link_event(&mut self, now: Now, event: LinkEvent) -> Result<(), CoreError> {
         self.now = now;
+        if !matches!(event, LinkEvent::Disconnected { .. }) {
+            self.check_connection_held(now.unix_s);
+        }
         match event {
             LinkEvent::Connected => {
                 if self.connected {
                     return Ok(());
                 }
                 self.connected = true;
+                self.link_watch.connected_unix_s = Some(now.unix_s);
                 self.submitted.clear();
                 self.in_flight.clear();
                 if self.options.commands {
@@ -48,6 +91,32 @@ impl ApplianceCore {
                 self.republish_all();
             }
             LinkEvent::Disconnected { reason } => {
+                let lasted = self
+                    .link_watch
+                    .connected_unix_s
+                    .take()
+                    .map(|t| now.unix_s - t);
+                if self.connected && lasted.is_some_and(|s| s < SHORT_CONNECTION_S) {
+                    self.link_watch.short_in_a_row += 1;
+                    if self.link_watch.short_in_a_row >= SHORT_CONNECTIONS_FOR_CLASH
+                        && self.link_watch.fault.is_none()
+                    {
+                        let line = format!(
+                            "MQTT: the broker closed the connection right after accepting it {} times in a row: \
+                             another client is probably connected with this box's client id '{}' \
+                             (two boxes with one device_id, or [mqtt] client_id set alike)",
+                            self.link_watch.short_in_a_row, self.options.client_id
+                        );
+                        self.log(LogLevel::Error, line);
+                        self.link_watch.fault = Some(format!(
+                            "client id '{}' clashes: the broker keeps closing the connection",
+                            self.options.client_id
+                        ));
+                        self.state_changed();
+                    }
+                } else if lasted.is_some() {
+                    self.link_watch.short_in_a_row = 0;
+                }
                 if self.connected {
                     self.reconnects += 1;
                     self.log(

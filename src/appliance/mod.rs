@@ -48,12 +48,33 @@ use crate::calibrate::record::CalibrationRecord;
 use crate::monitor::robot_watch::{RobotWatch, RobotWatchError, RobotWatchOptions};
 use crate::monitor::{ComponentSpec, Monitor, MonitorOptions};
 use crate::protocol::recalibration::{OptionsError, RecalibrationMachine, RecalibrationOptions};
-use crate::publish::requests::CommandAuth;
+use crate::publish::requests::{CommandAuth, SeenRequest};
 use crate::publish::{rfc3339, InfoPayload, StatePayload, Topics};
 
 /// Default bound on the events kept until the broker acknowledges them (an event is a few
 /// hundred bytes: a few MB at most). Beyond it the oldest are dropped, and that is logged.
 pub const DEFAULT_OUTBOX_CAPACITY: usize = 10_000;
+
+/// A write of the state directory that failed is tried again this often, s (on the
+/// monitor's clock): a full disk that gets space again ends the fault by itself.
+pub const STORE_RETRY_S: f64 = 10.0;
+
+/// What a failed write left only in memory.
+#[derive(Debug, Clone, Default)]
+struct Unstored {
+    /// The reason of the layout version that could not be written.
+    layout: Option<String>,
+    /// Events not in the outbox (they are still sent from memory).
+    events: Vec<u64>,
+    seen_requests: bool,
+    tried_s: f64,
+}
+
+impl Unstored {
+    fn is_empty(&self) -> bool {
+        self.layout.is_none() && self.events.is_empty() && !self.seen_requests
+    }
+}
 
 /// The two clocks of one input, s.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -86,6 +107,30 @@ pub struct ApplianceOptions {
     pub recalibration: RecalibrationOptions,
     /// Events kept until acknowledged, at most.
     pub outbox_capacity: usize,
+    /// The MQTT client id, named when the broker keeps closing the connection (another
+    /// client with the same id).
+    pub client_id: String,
+}
+
+impl ApplianceOptions {
+    /// The options of a box with these components and every default: commands off, no
+    /// discovery, no robot, state renewed every 60 s, client id `cellwatch-<device_id>`.
+    pub fn new(device_id: &str, prefix: &str, components: Vec<ComponentSpec>) -> Self {
+        ApplianceOptions {
+            device_id: device_id.to_string(),
+            prefix: prefix.to_string(),
+            components,
+            monitor: MonitorOptions::default(),
+            commands: false,
+            discovery_prefix: None,
+            config_hash: "0".repeat(64),
+            state_interval_s: 60.0,
+            robot_watch: None,
+            recalibration: RecalibrationOptions::default(),
+            outbox_capacity: DEFAULT_OUTBOX_CAPACITY,
+            client_id: format!("cellwatch-{device_id}"),
+        }
+    }
 }
 
 /// One event kept until the broker acknowledges it.
@@ -137,6 +182,15 @@ pub struct Restored {
     pub quarantined_events: Vec<String>,
     /// The last event number ever issued (the outbox keeps it), so ids keep growing.
     pub last_event_seq: u64,
+    /// The outbox's epoch (8 hex digits), in every event id, and a line for the log when it is
+    /// new (a lost counter is a WARN).
+    pub event_epoch: String,
+    pub epoch_note: Option<(LogLevel, String)>,
+    /// The signed requests seen before the restart (`state_dir/requests-seen.json`), so a
+    /// replay is refused across it.
+    pub seen_requests: Vec<SeenRequest>,
+    /// The kept list could not be read: why, and when (Unix s).
+    pub seen_requests_lost: Option<(String, f64)>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -164,14 +218,25 @@ pub struct ApplianceCore {
     submitted: VecDeque<Option<u64>>,
     in_flight: Vec<(u16, u64)>,
     reconnects: u64,
+    /// Connections the broker closed right after accepting them (`link.rs`).
+    link_watch: link::LinkWatch,
+    /// How many requests may come, the topics just cleared, the last rebaseline's answer
+    /// (`requests.rs`).
+    request_guard: requests::RequestGuard,
     /// Events not yet acknowledged, oldest first, and the last number issued.
     pending: VecDeque<PendingEvent>,
     last_seq: u64,
+    /// The outbox's epoch: ids are `<device_id>-<epoch>-<seq>`.
+    event_epoch: String,
     /// What `…/state` says: the first frame makes it `running`; a source fault, a store fault
     /// and a recalibration change it (`state_payload`).
     running: bool,
     source_fault: Option<String>,
     store_fault: Option<(StoreKind, String)>,
+    /// What could not be written, tried again every [`STORE_RETRY_S`] until it is.
+    unstored: Unstored,
+    /// The reason of the last layout version asked for (a retry writes it under it).
+    last_layout_reason: String,
     calibrating: bool,
     /// The state last published, so it is published on change only.
     published_state: Option<(&'static str, Option<String>)>,
@@ -211,6 +276,9 @@ impl ApplianceCore {
     ) -> Result<ApplianceCore, CoreError> {
         let mut effects = Vec::new();
         let mut log = |level, line: String| effects.push(Effect::Log(level, line));
+        if let Some((level, note)) = &restored.epoch_note {
+            log(*level, format!("outbox: {note}"));
+        }
         for q in &restored.quarantined_events {
             log(LogLevel::Warn, format!("outbox: {q}"));
         }
@@ -263,6 +331,21 @@ impl ApplianceCore {
                 ),
             );
         }
+        let mut auth = auth;
+        if let Some(auth) = auth.as_mut() {
+            auth.bind(&options.prefix, &options.device_id);
+            auth.restore_seen(&restored.seen_requests);
+            if let Some((why, at_unix_s)) = &restored.seen_requests_lost {
+                log(
+                    LogLevel::Warn,
+                    format!(
+                        "{why}; signed requests from before this start are refused for {} s",
+                        crate::publish::requests::SEEN_REQUEST_MEMORY_S
+                    ),
+                );
+                auth.seen_list_lost(*at_unix_s);
+            }
+        }
         let n = options.components.len();
         let recalibration = RecalibrationMachine::new(options.recalibration.clone())?;
         let last_seq = restored
@@ -280,11 +363,16 @@ impl ApplianceCore {
             submitted: VecDeque::new(),
             in_flight: Vec::new(),
             reconnects: 0,
+            link_watch: link::LinkWatch::default(),
+            request_guard: requests::RequestGuard::default(),
             pending: restored.pending_events.into_iter().collect(),
             last_seq,
+            event_epoch: restored.event_epoch,
             running: false,
             source_fault: None,
             store_fault: None,
+            unstored: Unstored::default(),
+            last_layout_reason: String::new(),
             calibrating: false,
             published_state: None,
             last_status: vec![None; n],
@@ -361,6 +449,9 @@ impl ApplianceCore {
         if let Some(reason) = &self.source_fault {
             return ("fault", Some(reason.clone()));
         }
+        if let Some(reason) = self.link_watch.fault() {
+            return ("fault", Some(reason.to_string()));
+        }
         if let Some((kind, reason)) = &self.store_fault {
             return (
                 "fault",
@@ -396,20 +487,92 @@ impl ApplianceCore {
     /// A write of the state directory failed: `fault` with the reason, an ERROR in the log.
     /// The box goes on; what could not be stored stays in memory (events are still sent).
     pub fn store_failed(&mut self, kind: StoreKind, reason: String) {
-        self.log(
-            LogLevel::Error,
-            format!(
-                "cannot write {}: {reason}; going on without it",
-                kind.as_str()
-            ),
-        );
+        // Once per fault: a retry that fails alike adds no line.
+        if self.store_fault.as_ref() != Some(&(kind, reason.clone())) {
+            self.log(
+                LogLevel::Error,
+                format!(
+                    "cannot write {}: {reason}; going on without it (tried again every {STORE_RETRY_S} s)",
+                    kind.as_str()
+                ),
+            );
+        }
+        match kind {
+            StoreKind::Layout => {
+                self.unstored.layout = Some(self.last_layout_reason.clone());
+            }
+            StoreKind::SeenRequests => self.unstored.seen_requests = true,
+            StoreKind::Outbox | StoreKind::Calibration => {}
+        }
+        if self.store_fault.is_none() {
+            self.unstored.tried_s = self.now.monitor_s;
+        }
         self.store_fault = Some((kind, reason));
         self.state_changed();
     }
 
+    /// The outbox could not take event `seq`: it stays in memory (and is sent from there),
+    /// `fault`, and it is written once the outbox can take it again.
+    pub fn event_not_stored(&mut self, seq: u64, reason: String) {
+        if !self.unstored.events.contains(&seq) {
+            self.unstored.events.push(seq);
+        }
+        self.store_failed(StoreKind::Outbox, reason);
+    }
+
+    /// Writes again what could not be written, at most every [`STORE_RETRY_S`].
+    fn retry_stores(&mut self) {
+        if self.unstored.is_empty() || self.now.monitor_s - self.unstored.tried_s < STORE_RETRY_S {
+            return;
+        }
+        self.unstored.tried_s = self.now.monitor_s;
+        if let Some(reason) = self.unstored.layout.clone() {
+            self.store_layout(&reason);
+        }
+        for seq in std::mem::take(&mut self.unstored.events) {
+            if let Some(e) = self.pending.iter().find(|e| e.seq == seq) {
+                self.effects.push(Effect::StoreEvent {
+                    seq,
+                    topic: e.topic.clone(),
+                    payload: e.payload.clone(),
+                });
+            }
+        }
+        if self.unstored.seen_requests {
+            if let Some(auth) = &self.auth {
+                self.effects.push(Effect::StoreSeenRequests(auth.seen()));
+            }
+        }
+        // Events that could not be written but reached the broker meanwhile leave nothing to
+        // write: the outbox's fault is over until a write fails again.
+        let retrying = self.unstored.layout.is_some()
+            || self
+                .effects
+                .iter()
+                .any(|e| matches!(e, Effect::StoreEvent { .. } | Effect::StoreSeenRequests(_)));
+        if !retrying && matches!(self.store_fault, Some((StoreKind::Outbox, _))) {
+            self.log(
+                LogLevel::Info,
+                "the events the outbox could not take have reached the broker".into(),
+            );
+            self.store_fault = None;
+            self.state_changed();
+        }
+    }
+
     /// A write of `kind` succeeded: a store fault of that kind is over.
     pub fn store_ok(&mut self, kind: StoreKind) {
-        if self.store_fault.as_ref().is_some_and(|(k, _)| *k == kind) {
+        match kind {
+            StoreKind::Layout => self.unstored.layout = None,
+            StoreKind::SeenRequests => self.unstored.seen_requests = false,
+            StoreKind::Outbox | StoreKind::Calibration => {}
+        }
+        // A write that succeeds shows the state directory takes writes again: with nothing
+        // left to write, a fault of any store but a calibration's install is over.
+        let over = self.store_fault.as_ref().is_some_and(|(k, _)| {
+            *k == kind || (*k != StoreKind::Calibration && kind != StoreKind::Calibration)
+        });
+        if over && self.unstored.is_empty() {
             self.log(
                 LogLevel::Info,
                 format!("{} can be written again", kind.as_str()),

@@ -65,6 +65,9 @@ pub enum ErrorKind {
     BadInput,
     /// Output could not be written: stdout, an output file, a report, a session (exit status 3).
     Output,
+    /// The machine is in the way (a read-only or full state directory) and a later try may
+    /// succeed: nothing for the user to edit (exit status 4; systemd restarts).
+    Environment,
 }
 
 /// Everything a command can fail with, each with its source's type.
@@ -138,6 +141,7 @@ impl CliError {
             CliError::Measure(e) if e.is_input_error() => ErrorKind::BadInput,
             CliError::Measure(_) => ErrorKind::Failed,
             CliError::Run(e) if e.is_input_error() => ErrorKind::BadInput,
+            CliError::Run(e) if e.is_environment_fault() => ErrorKind::Environment,
             CliError::Run(_) => ErrorKind::Failed,
             CliError::Report(crate::report::ReportError::Write { .. }) => ErrorKind::Output,
             CliError::Report(_) => ErrorKind::Failed,

@@ -132,6 +132,9 @@ pub const MAX_PACKET_BYTES: usize = 256 * 1024;
 /// such messages away altogether.
 pub const MAX_INCOMING_PACKET_BYTES: usize = 64 * 1024 * 1024;
 
+/// Link events queued for the caller at most; more wait in the socket.
+const EVENTS_QUEUED: usize = 4096;
+
 /// A running link (see the module docs).
 pub struct MqttLink {
     client: Client,
@@ -208,7 +211,9 @@ impl MqttLink {
             (false, None) => {}
         }
         let (client, mut connection) = Client::new(mqtt, opts.queue.max(8));
-        let (tx, rx) = mpsc::channel();
+        // Bounded: a flood of messages waits in the socket and the broker, not in this
+        // process's memory (the thread blocks until the caller has taken some).
+        let (tx, rx) = mpsc::sync_channel(EVENTS_QUEUED);
         let stop = Arc::new(AtomicBool::new(false));
         let stop_thread = stop.clone();
         let thread = std::thread::Builder::new()

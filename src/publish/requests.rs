@@ -10,9 +10,13 @@
 //! With `[mqtt] command_key_file` set, every request is signed: the payload is
 //! `{"request": "<the request JSON as a string>", "hmac": "<hex HMAC-SHA256 of that string>"}`
 //! and the inner request must carry `"cmd": "<cmd>"` (the command of the topic, so a signed
-//! request cannot be replayed on another command's topic) and `"ts": <Unix seconds>` no further
-//! than 60 s from the box's clock. A request seen once (same MAC) within that window is refused
-//! as a replay. The key is the bytes of the key file, whitespace trimmed, at least 16 bytes.
+//! request cannot be replayed on another command's topic), `"device": "<device_id>"` and
+//! `"prefix": "<prefix>"` (the box it was signed for, so it cannot be replayed on another box
+//! sharing the key) and `"ts": <Unix seconds>` no further than 60 s from the box's clock. A
+//! request seen once (same MAC) within twice that window is refused as a replay; the list of
+//! seen MACs is the core's to keep across restarts ([`CommandAuth::seen`],
+//! [`CommandAuth::restore_seen`]). The key is the bytes of the key file, whitespace trimmed,
+//! at least 16 bytes.
 
 use std::collections::VecDeque;
 
@@ -67,11 +71,29 @@ pub enum RequestError {
     Unauthenticated(String),
 }
 
-/// The command key and the recently seen signed requests.
+/// How long a seen MAC is remembered, s: a request is fresh for `MAX_REQUEST_AGE_S` either
+/// side of the box's clock.
+pub const SEEN_REQUEST_MEMORY_S: f64 = 2.0 * MAX_REQUEST_AGE_S;
+
+/// A signed request admitted once: its MAC and when it came (the box's clock, Unix s).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SeenRequest {
+    pub received_unix_s: f64,
+    /// 64 hex digits.
+    pub hmac: String,
+}
+
+/// The command key, the box requests must be signed for, and the recently seen signed
+/// requests.
 #[derive(Debug, Clone)]
 pub struct CommandAuth {
     key: Vec<u8>,
+    /// (prefix, device_id) every signed request must name.
+    bound_to: (String, String),
     recent: VecDeque<(f64, Vec<u8>)>,
+    /// The seen list of before a restart was lost at this time (Unix s): a request signed
+    /// before it may have been acted on, so it is refused.
+    not_signed_before_unix_s: Option<f64>,
 }
 
 impl CommandAuth {
@@ -86,8 +108,43 @@ impl CommandAuth {
         }
         Ok(CommandAuth {
             key: text.to_vec(),
+            bound_to: (String::new(), String::new()),
             recent: VecDeque::new(),
+            not_signed_before_unix_s: None,
         })
+    }
+
+    /// The box whose requests this key checks: each must name this prefix and device id.
+    pub fn bind(&mut self, prefix: &str, device_id: &str) {
+        self.bound_to = (prefix.to_string(), device_id.to_string());
+    }
+
+    /// The signed requests admitted within [`SEEN_REQUEST_MEMORY_S`] of the last one, oldest
+    /// first: what must survive a restart.
+    pub fn seen(&self) -> Vec<SeenRequest> {
+        self.recent
+            .iter()
+            .map(|(t, mac)| SeenRequest {
+                received_unix_s: *t,
+                hmac: hex(mac),
+            })
+            .collect()
+    }
+
+    /// Puts back the seen list kept from before a restart (entries that are not 64 hex digits
+    /// are dropped: their requests were not authentic anyway).
+    pub fn restore_seen(&mut self, seen: &[SeenRequest]) {
+        self.recent = seen
+            .iter()
+            .filter(|s| s.received_unix_s.is_finite())
+            .filter_map(|s| Some((s.received_unix_s, unhex(&s.hmac)?)))
+            .collect();
+    }
+
+    /// The kept seen list could not be read at `at_unix_s`: until the window has passed, a
+    /// request signed before then is refused.
+    pub fn seen_list_lost(&mut self, at_unix_s: f64) {
+        self.not_signed_before_unix_s = Some(at_unix_s);
     }
 
     /// The hex HMAC-SHA256 of `text` under this key (what a sender computes).
@@ -164,6 +221,23 @@ impl CommandAuth {
             }
             None => return Err(unauth("the signed request has no \"cmd\"")),
         }
+        let (prefix, device_id) = &self.bound_to;
+        for (field, expected) in [("device", device_id), ("prefix", prefix)] {
+            match inner.get(field).and_then(Value::as_str) {
+                Some(v) if v == expected.as_str() => {}
+                Some(v) => {
+                    return Err(unauth(&format!(
+                        "signed for {field} '{}', this box's is '{expected}' (keys are per box)",
+                        v.escape_debug()
+                    )))
+                }
+                None => {
+                    return Err(unauth(&format!(
+                        "the signed request has no \"{field}\" (this box's is '{expected}')"
+                    )))
+                }
+            }
+        }
         let ts = inner
             .get("ts")
             .and_then(Value::as_f64)
@@ -175,10 +249,19 @@ impl CommandAuth {
                 crate::limits::compact(age)
             )));
         }
+        if let Some(lost) = self.not_signed_before_unix_s {
+            if now_unix_s - lost > SEEN_REQUEST_MEMORY_S {
+                self.not_signed_before_unix_s = None;
+            } else if ts < lost {
+                return Err(unauth(
+                    "signed before this box's start, whose list of seen requests was lost: it may have been acted on; sign it again",
+                ));
+            }
+        }
         while self
             .recent
             .front()
-            .is_some_and(|(t, _)| *t < now_unix_s - 2.0 * MAX_REQUEST_AGE_S)
+            .is_some_and(|(t, _)| *t < now_unix_s - SEEN_REQUEST_MEMORY_S)
         {
             self.recent.pop_front();
         }
@@ -253,7 +336,8 @@ pub fn parse_request(
         other => return Err(with_id(RequestError::UnknownCommand(other.to_string()))),
     };
     for key in fields.keys() {
-        if !["request_id", "cmd", "ts"].contains(&key.as_str()) && !allowed.contains(&key.as_str())
+        if !["request_id", "cmd", "ts", "device", "prefix"].contains(&key.as_str())
+            && !allowed.contains(&key.as_str())
         {
             return Err(with_id(RequestError::BadField {
                 field: key.clone(),
@@ -357,10 +441,18 @@ mod tests {
         serde_json::json!({"request": inner, "hmac": auth.sign(inner)}).to_string()
     }
 
+    fn auth_for_cell_a(key: &[u8]) -> CommandAuth {
+        let mut auth = CommandAuth::from_key_file_bytes(key).unwrap();
+        auth.bind("cellwatch", "cell-a");
+        auth
+    }
+
     #[test]
     fn signed_requests_are_checked_for_key_command_age_and_replay() {
-        let mut auth = CommandAuth::from_key_file_bytes(b"0123456789abcdef0123\n").unwrap();
-        let inner = format!(r#"{{"cmd":"rebaseline","ts":{NOW},"component":"pallet"}}"#);
+        let mut auth = auth_for_cell_a(b"0123456789abcdef0123\n");
+        let inner = format!(
+            r#"{{"cmd":"rebaseline","device":"cell-a","prefix":"cellwatch","ts":{NOW},"component":"pallet"}}"#
+        );
         let payload = signed(&auth, &inner);
         let r =
             parse_request("rebaseline", payload.as_bytes(), Some(&mut auth), NOW + 1.0).unwrap();
@@ -380,7 +472,10 @@ mod tests {
         assert!(e(&mut auth, "status", &payload).contains("signed for command 'rebaseline'"));
         let other = CommandAuth::from_key_file_bytes(b"another key of enough length").unwrap();
         assert!(e(&mut auth, "rebaseline", &signed(&other, &inner)).contains("does not match"));
-        let old = format!(r#"{{"cmd":"status","ts":{}}}"#, NOW - 300.0);
+        let old = format!(
+            r#"{{"cmd":"status","device":"cell-a","prefix":"cellwatch","ts":{}}}"#,
+            NOW - 300.0
+        );
         let old = signed(&auth, &old);
         assert!(e(&mut auth, "status", &old).contains("60 s"));
         assert!(e(&mut auth, "status", r#"{"cmd":"status"}"#).contains("'request' is missing"));
@@ -389,5 +484,75 @@ mod tests {
         assert!(CommandAuth::from_key_file_bytes(b"short")
             .unwrap_err()
             .contains("16"));
+    }
+
+    /// Issue 17, defect 5: a request signed for another box (device id or prefix) is refused,
+    /// and one that names none.
+    #[test]
+    fn a_signed_request_is_bound_to_its_box() {
+        let mut auth = auth_for_cell_a(b"one key shared by two boxes");
+        let e = |auth: &mut CommandAuth, inner: &str| {
+            parse_request("status", signed(auth, inner).as_bytes(), Some(auth), NOW)
+                .unwrap_err()
+                .1
+                .to_string()
+        };
+        let other =
+            format!(r#"{{"cmd":"status","device":"other-cell","prefix":"cellwatch","ts":{NOW}}}"#);
+        assert!(
+            e(&mut auth, &other).contains("signed for device 'other-cell', this box's is 'cell-a'")
+        );
+        let plant =
+            format!(r#"{{"cmd":"status","device":"cell-a","prefix":"plant-2","ts":{NOW}}}"#);
+        assert!(e(&mut auth, &plant).contains("signed for prefix 'plant-2'"));
+        let unbound = format!(r#"{{"cmd":"status","ts":{NOW}}}"#);
+        assert!(e(&mut auth, &unbound).contains("no \"device\" (this box's is 'cell-a')"));
+        let own =
+            format!(r#"{{"cmd":"status","device":"cell-a","prefix":"cellwatch","ts":{NOW}}}"#);
+        assert!(parse_request(
+            "status",
+            signed(&auth, &own).as_bytes(),
+            Some(&mut auth),
+            NOW
+        )
+        .is_ok());
+    }
+
+    /// Issue 17, defect 4 (the parser's half): the seen list carried over a restart refuses a
+    /// replay; a lost list refuses what was signed before the start, for the window only.
+    #[test]
+    fn the_seen_list_survives_a_restart_and_a_lost_one_closes_the_window() {
+        let key = b"0123456789abcdef0123";
+        let mut auth = auth_for_cell_a(key);
+        let inner =
+            format!(r#"{{"cmd":"status","device":"cell-a","prefix":"cellwatch","ts":{NOW}}}"#);
+        let payload = signed(&auth, &inner);
+        parse_request("status", payload.as_bytes(), Some(&mut auth), NOW).unwrap();
+        let kept = auth.seen();
+        assert_eq!(kept.len(), 1);
+        let mut restarted = auth_for_cell_a(key);
+        restarted.restore_seen(&kept);
+        let again = parse_request(
+            "status",
+            payload.as_bytes(),
+            Some(&mut restarted),
+            NOW + 8.0,
+        );
+        assert!(again.unwrap_err().1.to_string().contains("replay"));
+        let mut lost = auth_for_cell_a(key);
+        lost.seen_list_lost(NOW + 5.0);
+        let again = parse_request("status", payload.as_bytes(), Some(&mut lost), NOW + 8.0);
+        assert!(again.unwrap_err().1.to_string().contains("was lost"));
+        let fresh = format!(
+            r#"{{"cmd":"status","device":"cell-a","prefix":"cellwatch","ts":{}}}"#,
+            NOW + 9.0
+        );
+        assert!(parse_request(
+            "status",
+            signed(&lost, &fresh).as_bytes(),
+            Some(&mut lost),
+            NOW + 9.0
+        )
+        .is_ok());
     }
 }

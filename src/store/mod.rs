@@ -4,6 +4,18 @@
 //!
 //! Must not touch: the solver, detection, the network.
 
+/// Whether an IO error is the machine's state rather than the user's setup: a read-only or
+/// full file system, a quota, a failing disk. Such a fault may pass (space freed, the file
+/// system remounted), so it is retried rather than reported as bad input.
+pub fn is_environment_fault(e: &std::io::Error) -> bool {
+    use std::io::ErrorKind;
+    const EIO: i32 = 5;
+    matches!(
+        e.kind(),
+        ErrorKind::ReadOnlyFilesystem | ErrorKind::StorageFull | ErrorKind::QuotaExceeded
+    ) || e.raw_os_error() == Some(EIO)
+}
+
 pub mod atomic_file;
 pub mod calibration;
 pub mod camera_file;
@@ -15,6 +27,7 @@ pub mod read_file;
 pub mod recording;
 pub mod rig_file;
 pub mod robot_file;
+pub mod seen_requests;
 pub mod session;
 pub mod toml_text;
 pub mod versioned;

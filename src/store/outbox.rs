@@ -6,8 +6,11 @@
 //! duplicate by id.
 //!
 //! Sequence numbers only grow: the appliance core issues them, and the last one stored is kept
-//! in `DIR/seq`, so ids stay unique across restarts even when the outbox was empty. How many
-//! messages it holds at most is the core's decision (it removes the oldest of a full one).
+//! in `DIR/seq`, so ids stay unique across restarts even when the outbox was empty. Ids also
+//! carry the outbox's epoch (`DIR/epoch`, 8 hex digits drawn at random): a new state
+//! directory, or a counter that was lost or corrupted, draws a new one, so an id is never
+//! issued twice over the box's life even when numbering starts again. How many messages it
+//! holds at most is the core's decision (it removes the oldest of a full one).
 //!
 //! Must not touch: MQTT itself (the `mqtt` room sends and reports acknowledgements), which
 //! message to drop.
@@ -37,7 +40,23 @@ pub struct Queued {
 pub struct Outbox {
     dir: PathBuf,
     last_seq: u64,
+    epoch: String,
+    /// Why a new epoch was drawn at this open (a new outbox, a lost counter).
+    epoch_note: Option<(EpochNote, String)>,
 }
+
+/// Why the outbox drew a new epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EpochNote {
+    /// A new outbox (or one from before epochs): nothing was lost.
+    New,
+    /// The counter could not be read: numbers may restart, the new epoch keeps ids unique.
+    CounterLost,
+}
+
+/// The files of the outbox directory that are not messages.
+const SEQ_FILE: &str = "seq";
+const EPOCH_FILE: &str = "epoch";
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutboxError + '_ {
     move |source| OutboxError::Io {
@@ -69,6 +88,28 @@ fn parse_message(
     Ok((topic.to_string(), bytes[nl + 1..].to_vec()))
 }
 
+fn is_epoch(text: &str) -> bool {
+    text.len() == 8
+        && text
+            .bytes()
+            .all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase())
+}
+
+/// 8 random hex digits from the kernel; should it not answer, the clock and the process id
+/// (unique enough with the device id beside them).
+fn draw_epoch() -> String {
+    use std::io::Read;
+    let mut bytes = [0u8; 4];
+    let random = std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes));
+    if random.is_err() {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        bytes = ((nanos ^ (u64::from(std::process::id()) << 32)) as u32).to_le_bytes();
+    }
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 impl Outbox {
     /// Opens (creating) the outbox in `dir`.
     pub fn open(dir: &Path) -> Result<Outbox, OutboxError> {
@@ -76,19 +117,78 @@ impl Outbox {
         let mut outbox = Outbox {
             dir: dir.to_path_buf(),
             last_seq: 0,
+            epoch: String::new(),
+            epoch_note: None,
         };
-        let stored = std::fs::read_to_string(dir.join("seq"))
-            .ok()
-            .and_then(|s| s.trim().parse::<u64>().ok())
-            .unwrap_or(0);
+        let seq_path = dir.join(SEQ_FILE);
+        // None: no counter yet; Some(None): a counter that does not read.
+        let stored = match std::fs::read(&seq_path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => Some(Err(e.to_string())),
+            Ok(bytes) => Some(
+                std::str::from_utf8(&bytes)
+                    .ok()
+                    .and_then(|s| s.trim().parse::<u64>().ok())
+                    .ok_or_else(|| "not a number".to_string()),
+            ),
+        };
         let newest_file = outbox.sequence_numbers()?.last().copied().unwrap_or(0);
-        outbox.last_seq = stored.max(newest_file);
+        outbox.last_seq = match &stored {
+            Some(Ok(n)) => (*n).max(newest_file),
+            _ => newest_file,
+        };
+        let epoch_path = dir.join(EPOCH_FILE);
+        let epoch = std::fs::read_to_string(&epoch_path)
+            .ok()
+            .map(|s| s.trim().to_string())
+            .filter(|s| is_epoch(s));
+        let lost = match (&epoch, &stored) {
+            (_, Some(Err(why))) => Some(why.clone()),
+            // An epoch without its counter: the counter was deleted.
+            (Some(_), None) => Some("missing".to_string()),
+            _ => None,
+        };
+        outbox.epoch = match (epoch, lost) {
+            (Some(epoch), None) => epoch,
+            (old, lost) => {
+                let fresh = draw_epoch();
+                outbox.epoch_note = Some(match lost {
+                    Some(why) => (
+                        EpochNote::CounterLost,
+                        format!(
+                            "{}: {why}; event numbers may start again, so ids go on under a new epoch {fresh}{}",
+                            seq_path.display(),
+                            old.map_or(String::new(), |o| format!(" (was {o})"))
+                        ),
+                    ),
+                    None => (EpochNote::New, format!("event ids under the new epoch {fresh}")),
+                });
+                // Durable before any id of it is issued, with a counter beside it (an epoch
+                // without one means a lost counter at the next open).
+                if !matches!(stored, Some(Ok(_))) {
+                    write_atomically(&seq_path, outbox.last_seq.to_string().as_bytes())
+                        .map_err(io(&seq_path))?;
+                }
+                write_atomically(&epoch_path, fresh.as_bytes()).map_err(io(&epoch_path))?;
+                fresh
+            }
+        };
         Ok(outbox)
     }
 
     /// The last sequence number stored (0 for a new outbox).
     pub fn last_seq(&self) -> u64 {
         self.last_seq
+    }
+
+    /// The epoch of the ids issued from this outbox: 8 hex digits.
+    pub fn epoch(&self) -> &str {
+        &self.epoch
+    }
+
+    /// Why this open drew a new epoch, in words for the log.
+    pub fn epoch_note(&self) -> Option<&(EpochNote, String)> {
+        self.epoch_note.as_ref()
     }
 
     fn path_of(&self, seq: u64) -> PathBuf {
@@ -113,7 +213,7 @@ impl Outbox {
     /// message is acknowledged and removed), then the message.
     pub fn push(&mut self, seq: u64, topic: &str, payload: &[u8]) -> Result<(), OutboxError> {
         if seq > self.last_seq {
-            let path = self.dir.join("seq");
+            let path = self.dir.join(SEQ_FILE);
             write_atomically(&path, seq.to_string().as_bytes()).map_err(io(&path))?;
             self.last_seq = seq;
         }
@@ -140,7 +240,7 @@ impl Outbox {
         for entry in std::fs::read_dir(&self.dir).map_err(io(&self.dir))? {
             let entry = entry.map_err(io(&self.dir))?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            if name == "seq" || name == QUARANTINE_DIR {
+            if name == SEQ_FILE || name == EPOCH_FILE || name == QUARANTINE_DIR {
                 continue;
             }
             let seq = name
@@ -239,6 +339,45 @@ mod tests {
         let o = Outbox::open(&dir).unwrap();
         assert_eq!(o.last_seq(), 3);
         assert!(o.is_empty().unwrap());
+    }
+
+    /// Issue 17, defect 7: a new outbox and a lost counter each draw a new epoch; a kept
+    /// counter keeps it.
+    #[test]
+    fn a_lost_counter_draws_a_new_epoch_and_a_kept_one_keeps_it() {
+        let dir = scratch("epoch");
+        let mut o = Outbox::open(&dir).unwrap();
+        let first = o.epoch().to_string();
+        assert!(is_epoch(&first), "{first}");
+        assert_eq!(o.epoch_note().map(|n| n.0), Some(EpochNote::New));
+        o.push(1, "cellwatch/a/events", b"{}").unwrap();
+        o.ack(1).unwrap();
+        drop(o);
+        let o = Outbox::open(&dir).unwrap();
+        assert_eq!(o.epoch(), first);
+        assert!(o.epoch_note().is_none());
+        drop(o);
+        std::fs::write(dir.join(SEQ_FILE), b"\x00garbage").unwrap();
+        let o = Outbox::open(&dir).unwrap();
+        assert_ne!(o.epoch(), first);
+        let (kind, note) = o.epoch_note().unwrap();
+        assert_eq!(*kind, EpochNote::CounterLost);
+        assert!(
+            note.contains("seq: not a number") && note.contains(&first),
+            "{note}"
+        );
+        assert_eq!(o.last_seq(), 0);
+        let second = o.epoch().to_string();
+        drop(o);
+        // The new epoch is stored: the same again at the next open.
+        std::fs::write(dir.join(SEQ_FILE), b"4").unwrap();
+        assert_eq!(Outbox::open(&dir).unwrap().epoch(), second);
+        // A counter deleted beside its epoch is lost too.
+        std::fs::remove_file(dir.join(SEQ_FILE)).unwrap();
+        let o = Outbox::open(&dir).unwrap();
+        assert_ne!(o.epoch(), second);
+        assert!(o.epoch_note().unwrap().1.contains("seq: missing"));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

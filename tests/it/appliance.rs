@@ -8,10 +8,10 @@
 use std::time::{Duration, Instant};
 
 use cellwatch::app::appliance::Appliance;
-use cellwatch::appliance::{ApplianceOptions, Now, DEFAULT_OUTBOX_CAPACITY};
+use cellwatch::appliance::{ApplianceOptions, Now};
 use cellwatch::calibrate::record::CalibrationRecord;
 use cellwatch::geometry::Pose;
-use cellwatch::monitor::{ComponentSpec, MonitorOptions, View};
+use cellwatch::monitor::{ComponentSpec, View};
 use cellwatch::mqtt::link::{BrokerUrl, LinkOptions, MqttLink};
 use cellwatch::publish::requests::CommandAuth;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
@@ -62,25 +62,19 @@ impl Cell {
 }
 
 fn options(commands: bool) -> ApplianceOptions {
+    let components = ["fixture-a", "pallet"]
+        .iter()
+        .map(|n| ComponentSpec {
+            name: n.to_string(),
+            threshold_mm: 1.5,
+            threshold_deg: 0.5,
+        })
+        .collect();
     ApplianceOptions {
-        device_id: "cell-a".into(),
-        prefix: "cellwatch".into(),
-        components: ["fixture-a", "pallet"]
-            .iter()
-            .map(|n| ComponentSpec {
-                name: n.to_string(),
-                threshold_mm: 1.5,
-                threshold_deg: 0.5,
-            })
-            .collect(),
-        monitor: MonitorOptions::default(),
         commands,
         discovery_prefix: Some("homeassistant".into()),
-        config_hash: "0".repeat(64),
         state_interval_s: 10.0,
-        robot_watch: None,
-        recalibration: Default::default(),
-        outbox_capacity: DEFAULT_OUTBOX_CAPACITY,
+        ..ApplianceOptions::new("cell-a", "cellwatch", components)
     }
 }
 
@@ -349,7 +343,7 @@ fn signed_commands_act_over_the_broker_and_a_retained_one_does_not() {
     let sub = Subscriber::start(broker.port, "cellwatch/cell-a/#");
     // A retained request, there before the appliance subscribes, arrives flagged retained at
     // its subscription and is ignored (no response, no change).
-    let inner_r = r#"{"cmd":"rebaseline","ts":1765630000,"request_id":"kept"}"#;
+    let inner_r = r#"{"cmd":"rebaseline","device":"cell-a","prefix":"cellwatch","ts":1765630000,"request_id":"kept"}"#;
     request(
         broker.port,
         "rebaseline",
@@ -389,10 +383,13 @@ fn signed_commands_act_over_the_broker_and_a_retained_one_does_not() {
     );
     // Signed: it acts.
     let now = 1_765_630_005.0;
-    let inner =
-        format!(r#"{{"cmd":"rebaseline","ts":{now},"request_id":"good","component":"fixture-a"}}"#);
+    let inner = format!(
+        r#"{{"cmd":"rebaseline","device":"cell-a","prefix":"cellwatch","ts":{now},"request_id":"good","component":"fixture-a"}}"#
+    );
     let signed = serde_json::json!({"request": inner, "hmac": auth.sign(&inner)}).to_string();
-    request(broker.port, "rebaseline", &signed, false);
+    // Published retained while the box is connected: the broker hands it on unflagged, so it
+    // acts (once), and the box clears it from the broker (issue 17, defect 6).
+    request(broker.port, "rebaseline", &signed, true);
     let r = response(&mut app, &mut cell, &sub, 60, "good");
     assert_eq!(r["status"], "ok", "{r}");
     assert_eq!(r["rebaselined"], serde_json::json!(["fixture-a"]));
@@ -403,7 +400,55 @@ fn signed_commands_act_over_the_broker_and_a_retained_one_does_not() {
             .any(|r| r.topic.contains("/response/") && r.payload.contains("\"kept\"")),
         "a retained request was acted on"
     );
+    run(&mut app, &mut cell, 70, 5, |_, _| {});
+    assert_eq!(
+        retained_on(broker.port, "cellwatch/cell-a/request/rebaseline"),
+        "",
+        "a request stayed retained on the broker"
+    );
+    app.shutdown(at(7.5));
+    // Restarted (issue 17, defect 4): the same signed request 3 s later is a replay still.
+    let mut app = Appliance::open(
+        &state,
+        options(true),
+        Some(link(&broker.url(), "cw-app-commands")),
+        Some(CommandAuth::from_key_file_bytes(key_text.as_bytes()).unwrap()),
+    )
+    .unwrap();
+    wait_connected(&mut app);
+    request(broker.port, "rebaseline", &signed, false);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut n = 80;
+    let refused = loop {
+        run(&mut app, &mut cell, n, 1, |_, _| {});
+        n += 1;
+        let answers: Vec<String> = sub
+            .messages()
+            .iter()
+            .filter(|r| r.topic == "cellwatch/cell-a/response/rebaseline")
+            .map(|r| r.payload.clone())
+            .filter(|p| p.contains("\"good\""))
+            .collect();
+        if answers.len() >= 2 {
+            break answers[1].clone();
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no answer to the replay: {answers:?}"
+        );
+    };
+    assert!(refused.contains("a replay"), "{refused}");
     app.shutdown(at(10.0));
+}
+
+/// What `topic` holds retained on the broker now ("" for nothing), as a new client sees it.
+fn retained_on(port: u16, topic: &str) -> String {
+    let out = std::process::Command::new("/usr/bin/mosquitto_sub")
+        .args(["-h", "127.0.0.1", "-p", &port.to_string(), "-t", topic])
+        .args(["--retained-only", "-C", "1", "-W", "2"])
+        .output()
+        .expect("mosquitto_sub");
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
 }
 
 #[test]

@@ -9,6 +9,7 @@ mod cli;
 mod dashboard;
 mod fuzz_regressions;
 mod holdout;
+mod hostile;
 mod hw;
 mod identify;
 mod layers;

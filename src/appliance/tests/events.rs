@@ -24,7 +24,7 @@ fn a_moved_component_is_one_event_stored_before_it_is_sent_after_its_layout() {
         (moved["distance_mm"].as_f64().unwrap() - 3.0).abs() < 0.2,
         "{moved}"
     );
-    assert_eq!(moved["id"], "cell-a-3");
+    assert_eq!(moved["id"], format!("cell-a-{EPOCH}-3"));
     // The layout first, then the outbox, then the publish of the event.
     let after = |pick: &dyn Fn(&Effect) -> bool| {
         h.effects[before..]
@@ -112,7 +112,7 @@ fn every_monitor_event_kind_becomes_its_mqtt_event() {
         assert_eq!(&h.event_types()[2..], expected, "{name}");
         // Each event's id is the next number, and each went to the outbox.
         for (k, e) in h.events().iter().enumerate() {
-            assert_eq!(e["id"], format!("cell-a-{}", k + 1), "{name}");
+            assert_eq!(e["id"], format!("cell-a-{EPOCH}-{}", k + 1), "{name}");
             assert!(
                 e["ts"].as_str().unwrap().starts_with("2025-12-13T"),
                 "{name}: {e}"
@@ -330,15 +330,21 @@ fn faults_are_the_state_until_they_are_over_and_a_frame_does_not_hide_a_recalibr
         state(&h)
     );
     assert_eq!(h.core.outbox_len(), 3, "the event is kept in memory");
-    // Space again: the next write clears it.
+    let moved_seq = 3;
+    assert!(!h.outbox.contains_key(&moved_seq));
+    // Space again (issue 17, defect 1): within STORE_RETRY_S the layout and the event that
+    // were not written are, and the fault is over, with nothing else happening in the cell.
     h.layout_fails = false;
     h.outbox_fails = false;
-    h.frames(20, |f, c| {
-        if f == 51 {
-            c.world_from_component[0] = pose(-3.0, 0.0, 0.0) * c.world_from_component[0];
-        }
-    });
-    assert_eq!(state(&h)["state"], "running");
+    let layouts = h.layouts.len();
+    h.frames((STORE_RETRY_S * FPS) as u64 + 1, |_, _| {});
+    assert_eq!(state(&h)["state"], "running", "{}", state(&h));
+    assert_eq!(h.layouts.len(), layouts + 1);
+    assert!(
+        h.outbox.contains_key(&moved_seq),
+        "the event went to the outbox"
+    );
+    assert!(h.logs_contain("can be written again"));
     // A recalibration (no robot: a rebaseline) says `calibrating` while it runs, and frames
     // do not overwrite it.
     let mut o = options(true);
@@ -445,4 +451,44 @@ fn the_robot_base_is_watched_while_a_calibration_is_in_force() {
     assert_eq!(state.json()["status"], "moved");
     assert_eq!(state.json()["threshold_mm"], 1.5);
     assert_eq!(h.core.alarms().collect::<Vec<_>>(), ["robot"]);
+}
+
+/// Issue 17, defect 13: a broker that closes the connection right after accepting it, three
+/// times in a row, is a client id in use elsewhere: an ERROR naming it, and `fault` in
+/// `…/state` until a connection holds.
+#[test]
+fn connections_closed_right_after_the_connect_say_the_client_id_clashes() {
+    let mut h = Harness::new(options(false));
+    h.connect();
+    h.establish();
+    h.disconnect();
+    for _ in 0..2 {
+        h.connect();
+        h.disconnect();
+    }
+    assert_eq!(
+        h.core.state().0,
+        "running",
+        "two short ones are no pattern yet"
+    );
+    h.connect();
+    h.disconnect();
+    assert!(h.logs_contain(
+        "another client is probably connected with this box's client id 'cellwatch-cell-a'"
+    ));
+    let (state, fault) = h.core.state();
+    assert_eq!(state, "fault");
+    assert!(fault
+        .unwrap()
+        .contains("client id 'cellwatch-cell-a' clashes"));
+    h.connect();
+    let published = h.last_on("cellwatch/cell-a/state").unwrap().json();
+    assert_eq!(published["state"], "fault", "{published}");
+    h.frames(40, |_, _| {});
+    assert_eq!(h.core.state().0, "running");
+    assert!(h.logs_contain("the connection holds again"));
+    assert_eq!(
+        h.last_on("cellwatch/cell-a/state").unwrap().json()["state"],
+        "running"
+    );
 }

@@ -19,6 +19,8 @@ use crate::protocol::recalibration::Action as RecalibrationAction;
 
 pub(super) const FPS: f64 = 10.0;
 pub(super) const T0_UNIX_S: f64 = 1_765_630_000.0;
+/// The outbox epoch of every harness that is not given one: ids are `cell-a-0000beef-<n>`.
+pub(super) const EPOCH: &str = "0000beef";
 
 pub(super) fn pose(x: f64, y: f64, z: f64) -> Pose {
     Pose::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
@@ -72,25 +74,19 @@ impl Cell {
 }
 
 pub(super) fn options(commands: bool) -> ApplianceOptions {
+    let components = ["fixture-a", "pallet"]
+        .iter()
+        .map(|n| ComponentSpec {
+            name: n.to_string(),
+            threshold_mm: 1.5,
+            threshold_deg: 0.5,
+        })
+        .collect();
     ApplianceOptions {
-        device_id: "cell-a".into(),
-        prefix: "cellwatch".into(),
-        components: ["fixture-a", "pallet"]
-            .iter()
-            .map(|n| ComponentSpec {
-                name: n.to_string(),
-                threshold_mm: 1.5,
-                threshold_deg: 0.5,
-            })
-            .collect(),
-        monitor: MonitorOptions::default(),
         commands,
         discovery_prefix: Some("homeassistant".into()),
-        config_hash: "0".repeat(64),
         state_interval_s: 10.0,
-        robot_watch: None,
-        recalibration: Default::default(),
-        outbox_capacity: DEFAULT_OUTBOX_CAPACITY,
+        ..ApplianceOptions::new("cell-a", "cellwatch", components)
     }
 }
 
@@ -116,6 +112,8 @@ pub(super) struct Harness {
     pub calibrations: Vec<CalibrationRecord>,
     pub robot_actions: Vec<RecalibrationAction>,
     pub subscriptions: Vec<String>,
+    /// The list of seen signed requests the core last asked to keep.
+    pub seen_requests: Vec<crate::publish::requests::SeenRequest>,
     /// Make the next stores fail (a full disk).
     pub outbox_fails: bool,
     pub layout_fails: bool,
@@ -136,9 +134,12 @@ impl Harness {
 
     pub fn restored(
         options: ApplianceOptions,
-        restored: Restored,
+        mut restored: Restored,
         auth: Option<CommandAuth>,
     ) -> Harness {
+        if restored.event_epoch.is_empty() {
+            restored.event_epoch = EPOCH.into();
+        }
         let core = ApplianceCore::new(options, auth, restored).unwrap();
         let mut h = Harness {
             core,
@@ -151,6 +152,7 @@ impl Harness {
             calibrations: Vec::new(),
             robot_actions: Vec::new(),
             subscriptions: Vec::new(),
+            seen_requests: Vec::new(),
             outbox_fails: false,
             layout_fails: false,
             calibration_fails: false,
@@ -196,7 +198,7 @@ impl Harness {
                     Effect::StoreEvent { seq, payload, .. } => {
                         if self.outbox_fails {
                             self.core
-                                .store_failed(StoreKind::Outbox, "No space left on device".into());
+                                .event_not_stored(seq, "No space left on device".into());
                         } else {
                             self.outbox.insert(seq, payload);
                             self.core.store_ok(StoreKind::Outbox);
@@ -223,11 +225,19 @@ impl Harness {
                         };
                         self.core.calibration_stored(result).unwrap();
                     }
+                    Effect::StoreSeenRequests(seen) => self.seen_requests = seen,
                     Effect::Robot(action) => self.robot_actions.push(action),
                     Effect::Log(..) => {}
                 }
             }
         }
+    }
+
+    /// Whether a log line holding `text` was asked for.
+    pub fn logs_contain(&self, text: &str) -> bool {
+        self.effects
+            .iter()
+            .any(|e| matches!(e, Effect::Log(_, line) if line.contains(text)))
     }
 
     pub fn connect(&mut self) {
