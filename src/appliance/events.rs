@@ -11,6 +11,7 @@
 
 use super::{
     ApplianceCore, CoreError, Effect, LogLevel, Now, PendingEvent, StoredLayout, StoredPose,
+    NOT_ESTABLISHED_AFTER_S,
 };
 use crate::geometry::Pose;
 use crate::monitor::robot_watch::{RobotEvent, RobotState, RobotWatch};
@@ -73,6 +74,7 @@ impl ApplianceCore {
             self.monitor_event(e);
         }
         for i in 0..self.monitor.component_count() {
+            self.watch_establishment(i);
             let status = self.monitor.state(i).map(|s| s.status.as_str());
             if status != self.last_status[i]
                 || now.monitor_s - self.last_state_publish_s[i] >= self.options.state_interval_s
@@ -121,6 +123,37 @@ impl ApplianceCore {
         }
         self.publish_robot_state();
         event
+    }
+
+    /// A component in view without a reference for [`NOT_ESTABLISHED_AFTER_S`]: a WARN naming
+    /// its noise beside its thresholds, and its state's `note`, until it is established.
+    fn watch_establishment(&mut self, i: usize) {
+        let (Some(state), Some(spec)) = (self.monitor.state(i), self.monitor.spec(i)) else {
+            return;
+        };
+        let now = self.now.monitor_s;
+        let in_view = state.last_seen_s.is_some_and(|t| now - t < 1.0);
+        if state.has_reference || !in_view {
+            if state.has_reference && self.not_established[i].take().is_some() {
+                self.publish_component_state(i);
+            }
+            self.unestablished_since_s[i] = None;
+            return;
+        }
+        let since = *self.unestablished_since_s[i].get_or_insert(now);
+        if now - since < NOT_ESTABLISHED_AFTER_S || self.not_established[i].is_some() {
+            return;
+        }
+        let note = format!(
+            "in view for {NOT_ESTABLISHED_AFTER_S} s without a reference: its views are not steady enough \
+             for threshold_mm = {} and threshold_deg = {} (one view scatters {:.3} mm, {:.3} deg; a \
+             reference needs its estimate within a quarter of the thresholds): raise the thresholds \
+             or steady the view",
+            spec.threshold_mm, spec.threshold_deg, state.noise_mm, state.noise_deg
+        );
+        self.log(LogLevel::Warn, format!("{}: {note}", spec.name));
+        self.not_established[i] = Some(note);
+        self.publish_component_state(i);
     }
 
     /// The robot watch's state, when the robot is watched.

@@ -269,12 +269,13 @@ impl ApplianceCore {
         if !self.connected {
             return;
         }
-        let payload = ComponentStatePayload::new(
+        let mut payload = ComponentStatePayload::new(
             &state,
             spec.threshold_mm,
             spec.threshold_deg,
             self.now.unix_s,
         );
+        payload.note = self.not_established[index].clone();
         let topic = self.topics.component_state(&spec.name);
         self.publish_json(topic, &payload, true);
     }

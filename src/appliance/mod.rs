@@ -55,6 +55,10 @@ use crate::publish::{rfc3339, InfoPayload, StatePayload, Topics};
 /// hundred bytes: a few MB at most). Beyond it the oldest are dropped, and that is logged.
 pub const DEFAULT_OUTBOX_CAPACITY: usize = 10_000;
 
+/// A component in view this long without a reference is said to be not steady enough for
+/// its thresholds (WARN, its state's `note`), s on the monitor's clock.
+pub const NOT_ESTABLISHED_AFTER_S: f64 = 30.0;
+
 /// A write of the state directory that failed is tried again this often, s (on the
 /// monitor's clock): a full disk that gets space again ends the fault by itself.
 pub const STORE_RETRY_S: f64 = 10.0;
@@ -242,6 +246,10 @@ pub struct ApplianceCore {
     published_state: Option<(&'static str, Option<String>)>,
     last_status: Vec<Option<&'static str>>,
     last_state_publish_s: Vec<f64>,
+    /// Per component: since when it has been in view without a reference (monitor s), and
+    /// what its state says once that has lasted [`NOT_ESTABLISHED_AFTER_S`] (`events.rs`).
+    unestablished_since_s: Vec<Option<f64>>,
+    not_established: Vec<Option<String>>,
     calibration: Option<CalibrationRecord>,
     calibration_history: Vec<CalibrationSummary>,
     /// The robot base's watch, while a calibration is in force and joints come in.
@@ -377,6 +385,8 @@ impl ApplianceCore {
             published_state: None,
             last_status: vec![None; n],
             last_state_publish_s: vec![f64::NEG_INFINITY; n],
+            unestablished_since_s: vec![None; n],
+            not_established: vec![None; n],
             calibration: None,
             calibration_history: restored.calibration_history,
             robot: None,

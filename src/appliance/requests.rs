@@ -312,12 +312,13 @@ impl ApplianceCore {
         let mut components = Map::new();
         for i in 0..self.monitor.component_count() {
             if let (Some(s), Some(spec)) = (self.monitor.state(i), self.monitor.spec(i)) {
-                let p = ComponentStatePayload::new(
+                let mut p = ComponentStatePayload::new(
                     &s,
                     spec.threshold_mm,
                     spec.threshold_deg,
                     self.now.unix_s,
                 );
+                p.note = self.not_established[i].clone();
                 components.insert(
                     spec.name.clone(),
                     serde_json::to_value(p).expect("serialises"),

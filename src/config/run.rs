@@ -214,6 +214,7 @@ impl RunConfig {
         // `run` always names its rigs (the sim default rigs are the measurement cell's).
         let rigs = sections::rigs(&cfg, raw.rigs.as_ref(), raw.board.is_some(), None)?;
         let world_rig = rigs.board(&cfg, raw.world.as_ref(), "world", "world")?;
+        check_scenario(&cfg, &camera, &rigs)?;
         if raw.component.is_empty() {
             return Err(cfg.key_error(
                 "[[component]]",
@@ -457,6 +458,32 @@ impl RunConfig {
     }
 }
 
+/// A `sim:` scenario file is read and checked with the config (its rigs included), so a
+/// scenario that cannot work is a config error at `check-config` and at the start of `run`,
+/// not a camera fault retried for ever.
+fn check_scenario(
+    cfg: &ConfigFile,
+    camera: &CameraConfig,
+    rigs: &RigSet,
+) -> Result<(), ConfigError> {
+    use crate::capture::{CameraSourceSpec, SimScenario};
+    let CameraSourceSpec::Sim(SimScenario::File(path)) = camera.source() else {
+        return Ok(());
+    };
+    let bad = |message: String| {
+        cfg.key_error(
+            "[camera] source",
+            format!("sim:{}: {message}", path.display()),
+        )
+    };
+    let text = crate::store::read_file::read_text(path)
+        .map_err(|e| bad(format!("cannot read the scenario: {e}")))?;
+    let names: Vec<&str> = rigs.rigs().iter().map(|r| r.name.as_str()).collect();
+    crate::sim::scenario::Scenario::from_toml_str(&text, &path.display().to_string(), &names)
+        .map_err(|e| bad(e.to_string()))?;
+    Ok(())
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -483,7 +510,42 @@ pub(crate) mod tests {
             Rig::planar_grid("tool", dict, 2, 2, 30.0, 8.0, 20).unwrap(),
         ];
         std::fs::write(d.join("rigs.toml"), crate::vision::rig::rigs_to_toml(&rigs)).unwrap();
+        std::fs::write(d.join("scenario.toml"), SCENARIO).unwrap();
         d
+    }
+
+    const SCENARIO: &str = "camera_position_mm = [350.0, -450.0, 800.0]\ncamera_target_mm = [20.0, 60.0, 0.0]\n[[component]]\nrig = \"fixture-a\"\ntranslation_mm = [230.0, 60.0, 0.0]\n";
+
+    /// Issue 17, defect 10: a scenario that cannot be rendered is the config's error (exit 2 at
+    /// check-config and run), not a camera fault retried for ever.
+    #[test]
+    fn a_sim_scenario_is_checked_with_the_config() {
+        let d = dir_named("-scenario");
+        let err = |source: &str| {
+            RunConfig::from_toml_str(
+                &GOOD.replace("sim:scenario.toml", source),
+                &d.join("run.toml"),
+            )
+            .unwrap_err()
+            .to_string()
+        };
+        let e = err("sim:nope.toml");
+        assert!(
+            e.contains("[camera] source") && e.contains("nope.toml") && e.contains("cannot read"),
+            "{e}"
+        );
+        assert!(err("sim:/dev/zero").contains("not a file cellwatch can read"));
+        let fifo = d.join("fifo");
+        let _ = std::fs::remove_file(&fifo);
+        assert!(std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success());
+        assert!(err("sim:fifo").contains("not a file cellwatch can read"));
+        std::fs::write(d.join("bad.toml"), SCENARIO.replace("fixture-a", "lathe")).unwrap();
+        assert!(err("sim:bad.toml").contains("lathe"));
+        assert!(RunConfig::from_toml_str(GOOD, &d.join("run.toml")).is_ok());
     }
 
     const GOOD: &str = "device_id = \"cell-a\"\nstate_dir = \"state\"\nrigs = \"rigs.toml\"\n[camera]\nsource = \"sim:scenario.toml\"\n[world]\nboard = \"world\"\n[[component]]\nname = \"fixture-a\"\nboard = \"fixture-a\"\n[mqtt]\nurl = \"mqtt://127.0.0.1:1883\"\n";

@@ -103,6 +103,10 @@ pub struct ComponentStatePayload {
     pub threshold_mm: f64,
     pub threshold_deg: f64,
     pub has_reference: bool,
+    /// Why the component has no reference yet, once it has been in view long enough to have
+    /// one (absent otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
     pub ts: String,
 }
 
@@ -119,6 +123,7 @@ impl ComponentStatePayload {
             threshold_mm,
             threshold_deg,
             has_reference: state.has_reference,
+            note: None,
             ts: rfc3339(unix_s),
         }
     }

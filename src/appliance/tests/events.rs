@@ -492,3 +492,37 @@ fn connections_closed_right_after_the_connect_say_the_client_id_clashes() {
         "running"
     );
 }
+
+/// Issue 17, "also": a component whose views never get steady enough for its thresholds is
+/// said so after NOT_ESTABLISHED_AFTER_S in view: a WARN with its noise and thresholds, and a
+/// `note` in its state; the other component is established as usual.
+#[test]
+fn a_component_never_steady_enough_for_its_thresholds_is_said_so() {
+    let mut o = options(false);
+    o.components[0].threshold_mm = 0.005;
+    let mut h = Harness::new(o);
+    h.connect();
+    h.frames((NOT_ESTABLISHED_AFTER_S * FPS) as u64 - 20, |_, _| {});
+    assert!(!h.logs_contain("without a reference"), "too early");
+    h.frames(40, |_, _| {});
+    assert_eq!(h.event_types(), ["reference_established:pallet"]);
+    assert!(h.logs_contain("fixture-a: in view for 30 s without a reference"));
+    assert!(h.logs_contain("threshold_mm = 0.005"));
+    let state = h
+        .last_on("cellwatch/cell-a/component/fixture-a/state")
+        .unwrap()
+        .json();
+    assert_eq!(state["has_reference"], false);
+    assert!(
+        state["note"]
+            .as_str()
+            .unwrap()
+            .contains("not steady enough"),
+        "{state}"
+    );
+    let pallet = h
+        .last_on("cellwatch/cell-a/component/pallet/state")
+        .unwrap()
+        .json();
+    assert!(pallet.get("note").is_none(), "{pallet}");
+}
