@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Fuzzes cellwatch's parsers of outside input with cargo-fuzz (libFuzzer): measurement logs,
-# replay files, session.toml, poses.csv, rig files, camera.yaml, measure configs, RTDE packages
-# and MQTT joint payloads (targets in fuzz/fuzz_targets/). Not part of scripts/test.sh.
+# replay files, session.toml, poses.csv, rig files, camera.yaml, measure configs, RTDE packages,
+# MQTT joint payloads, MQTT requests (signed or not) and the state directory's outbox and
+# seen-request files (targets in fuzz/fuzz_targets/). Not part of scripts/test.sh.
 #
 #   scripts/fuzz.sh [TARGET|all] [SECONDS]     default: all targets, 600 s each, one at a time
 #
@@ -23,7 +24,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/deps.sh
 
-all=(measurement_log replay session_toml poses_csv rigs camera_yaml measure_config rtde mqtt_payload)
+all=(measurement_log replay session_toml poses_csv rigs camera_yaml measure_config rtde mqtt_payload mqtt_request outbox_file)
 target=${1:-all}
 seconds=${2:-600}
 shift $(( $# < 2 ? $# : 2 ))   # the rest goes to libFuzzer

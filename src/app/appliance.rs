@@ -113,12 +113,9 @@ impl Appliance {
             quarantined_events: quarantined,
             last_event_seq: outbox.last_seq(),
             event_epoch: outbox.epoch().to_string(),
-            epoch_note: outbox.epoch_note().map(|(kind, note)| {
-                let level = match kind {
-                    EpochNote::New => LogLevel::Info,
-                    EpochNote::CounterLost => LogLevel::Warn,
-                };
-                (level, note.clone())
+            // A new outbox's epoch is nothing to report; a lost counter is.
+            epoch_note: outbox.epoch_note().and_then(|(kind, note)| {
+                (*kind == EpochNote::CounterLost).then(|| (LogLevel::Warn, note.clone()))
             }),
             seen_requests: seen,
             seen_requests_lost: seen_lost,

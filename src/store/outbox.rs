@@ -74,6 +74,15 @@ fn parse_message(
     topic_ok: &impl Fn(&str) -> bool,
 ) -> Result<(String, Vec<u8>), String> {
     let bytes = crate::store::read_file::read_bytes(path).map_err(|e| e.to_string())?;
+    parse_message_bytes(&bytes, topic_ok)
+}
+
+/// The topic and payload of an outbox file's bytes (the topic line, a newline, the payload),
+/// or why they are not a queued message of a topic `topic_ok` takes.
+pub fn parse_message_bytes(
+    bytes: &[u8],
+    topic_ok: &impl Fn(&str) -> bool,
+) -> Result<(String, Vec<u8>), String> {
     let nl = bytes
         .iter()
         .position(|&b| b == b'\n')

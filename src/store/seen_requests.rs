@@ -28,6 +28,18 @@ struct File {
     seen: Vec<SeenRequest>,
 }
 
+/// The seen list in a file's bytes, or what is wrong with them.
+pub fn parse(bytes: &[u8]) -> Result<Vec<SeenRequest>, String> {
+    let file: File = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
+    if file.version != 1 {
+        return Err(format!(
+            "version {} (this cellwatch reads version 1)",
+            file.version
+        ));
+    }
+    Ok(file.seen)
+}
+
 /// The list's file in `state_dir`.
 #[derive(Debug, Clone)]
 pub struct SeenRequestsFile {
@@ -48,16 +60,7 @@ impl SeenRequestsFile {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
             Err(e) => return Err(format!("{}: {e}", self.path.display())),
         };
-        let file: File =
-            serde_json::from_slice(&bytes).map_err(|e| format!("{}: {e}", self.path.display()))?;
-        if file.version != 1 {
-            return Err(format!(
-                "{}: version {} (this cellwatch reads version 1)",
-                self.path.display(),
-                file.version
-            ));
-        }
-        Ok(file.seen)
+        parse(&bytes).map_err(|e| format!("{}: {e}", self.path.display()))
     }
 
     /// Replaces the list; durable when this returns.

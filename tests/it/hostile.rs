@@ -251,11 +251,6 @@ fn a_request_flood_neither_stops_the_frames_nor_starves_the_watchdog() {
     std::thread::sleep(Duration::from_secs(12));
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     listener.join().unwrap();
-    let log = log_of(&dir);
-    assert!(
-        log.contains("request(s) not taken: more than 5 a second"),
-        "{log}"
-    );
     let pings: Vec<Instant> = pings.lock().unwrap().clone();
     let during: Vec<&Instant> = pings.iter().filter(|t| **t >= flood_started).collect();
     assert!(during.len() >= 2, "{} pings after the flood", during.len());
@@ -294,6 +289,11 @@ fn a_request_flood_neither_stops_the_frames_nor_starves_the_watchdog() {
         })
         .count();
     assert!(outbox < 50, "{outbox} files in the outbox");
+    let log = log_of(&dir);
+    assert!(
+        log.contains("request(s) not taken: more than 5 a second"),
+        "{log}"
+    );
 }
 
 /// The frames counted in the last `…/stats` (published every stats interval), or 0.
