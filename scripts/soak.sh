@@ -26,6 +26,7 @@ if [[ ! -x $bin ]]; then
   source scripts/deps.sh
   cargo build --release --bin cellwatch
 fi
+bin=$(realpath "$bin")
 command -v mosquitto_sub >/dev/null || { echo "soak: mosquitto-clients are needed (scripts/deps.sh)" >&2; exit 2; }
 rm -rf "$out"
 mkdir -p "$out/state"
@@ -61,6 +62,7 @@ cat > "$out/run.toml" <<EOF
 device_id = "soak-cell"
 state_dir = "state"
 rigs = "rigs.toml"
+[monitor]
 stats_interval_s = 60.0
 [camera]
 source = "sim:scenario.toml"
@@ -102,7 +104,7 @@ pids+=($!)
 ( while true; do mosquitto_sub -p "$port" -q 1 -i soak-events -c -t 'cellwatch/soak-cell/events' >> "$out/events.jsonl" 2>/dev/null || true; sleep 1; done ) &
 pids+=($!)
 
-(cd "$out" && exec nice -n "${SOAK_NICE:-0}" "$OLDPWD/$bin" run --config run.toml) 2> "$out/run.log" &
+(cd "$out" && exec nice -n "${SOAK_NICE:-0}" "$bin" run --config run.toml) 2> "$out/run.log" &
 cw=$!
 pids+=("$cw")
 
@@ -128,10 +130,11 @@ except Exception: print(0)")
   rss=$(awk '/^VmRSS/ {print $2}' "/proc/$cw/status")
   threads=$(awk '/^Threads/ {print $2}' "/proc/$cw/status")
   fds=$(ls "/proc/$cw/fd" | wc -l)
-  outbox=$(find "$out/state/outbox" -maxdepth 1 -name '*.msg' 2>/dev/null | wc -l)
-  state_kib=$(du -sk "$out/state" | cut -f1)
-  layouts=$(find "$out/state/layout" -name 'layout-*.json' 2>/dev/null | wc -l)
-  events=$(wc -l < "$out/events.jsonl" 2>/dev/null || echo 0)
+  # (Directories that do not exist yet count 0.)
+  outbox=$( (find "$out/state/outbox" -maxdepth 1 -name '*.msg' 2>/dev/null || true) | wc -l)
+  state_kib=$( (du -sk "$out/state" 2>/dev/null || echo 0) | cut -f1)
+  layouts=$( (find "$out/state/layout" -name 'layout-*.json' 2>/dev/null || true) | wc -l)
+  events=$( (cat "$out/events.jsonl" 2>/dev/null || true) | wc -l)
   echo "$now,$frames,$rss,$fds,$threads,$outbox,$state_kib,$layouts,$events,$restarts" >> "$out/samples.csv"
   (( now >= end_s )) && break
   sleep 30
