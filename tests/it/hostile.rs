@@ -245,10 +245,27 @@ fn a_request_flood_neither_stops_the_frames_nor_starves_the_watchdog() {
     let flood_started = Instant::now();
     std::io::Write::write_all(&mut publisher.stdin.take().unwrap(), lines.as_bytes()).unwrap();
     assert!(publisher.wait().unwrap().success());
-    // Until every request has been looked at (the over-rate count is logged every 10 s), then
-    // 12 s more of frames.
+    // Until the box has looked at the flood (the first request over the rate is logged at
+    // once) and then rendered and watched 20 s more of its cell (…/stats every 10 s of frame
+    // time), with the watchdog listened to all along.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !log_of(&dir).contains("request(s) not taken") {
+        assert!(
+            Instant::now() < deadline,
+            "the flood was not looked at: {}",
+            log_of(&dir)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let frames_before = frames_published(&sub);
-    std::thread::sleep(Duration::from_secs(12));
+    while frames_published(&sub) < frames_before + 200 {
+        assert!(
+            Instant::now() < deadline,
+            "the frames stopped: {}",
+            log_of(&dir)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     listener.join().unwrap();
     let pings: Vec<Instant> = pings.lock().unwrap().clone();
@@ -280,7 +297,6 @@ fn a_request_flood_neither_stops_the_frames_nor_starves_the_watchdog() {
         established <= 1 + ok,
         "{established} reference_established events"
     );
-    assert!(frames_published(&sub) > frames_before, "the frames stopped");
     let outbox = std::fs::read_dir(state.join("outbox"))
         .unwrap()
         .filter(|e| {

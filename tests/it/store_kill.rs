@@ -1,6 +1,6 @@
 //! The versioned store under SIGKILL: a child process (this test binary, re-run with the
 //! ignored writer test below) stores versions of a document in a tight loop and is killed at
-//! a random instant, 200 times. After every kill the store, read back through its own API,
+//! a random instant, 200 times (`CELLWATCH_STORE_KILLS=1000` for more). After every kill the store, read back through its own API,
 //! holds the last version the child reported as stored (the old one) or the one after it
 //! (the new one, in flight at the kill), whole; never a torn, empty or missing version, and the
 //! history stays readable.
@@ -146,8 +146,17 @@ fn write_and_kill_with(writer: &str, exe: &Path, dir: &PathBuf, delay: Duration)
     (last, pid)
 }
 
+/// Kills per run: 200 in the suite; `CELLWATCH_STORE_KILLS` for a longer run.
+fn kills() -> u64 {
+    std::env::var("CELLWATCH_STORE_KILLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200)
+}
+
 #[test]
-fn two_hundred_sigkills_during_store_writes_leave_the_old_or_the_new_version() {
+fn sigkills_during_store_writes_leave_the_old_or_the_new_version() {
+    let kills = kills();
     let exe = std::env::current_exe().unwrap();
     let dir = scratch_dir("store_kill");
     let store = VersionedStore::new(&dir, NAME, KEEP);
@@ -155,7 +164,7 @@ fn two_hundred_sigkills_during_store_writes_leave_the_old_or_the_new_version() {
     let started = Instant::now();
     let mut in_force = 0u64;
     let (mut kills_old, mut kills_new, mut kills_in_write) = (0, 0, 0);
-    for kill in 0..200 {
+    for kill in 0..kills {
         let delay = Duration::from_micros(rng.gen_range(0..=30_000));
         let (reported, pid) = write_and_kill(&exe, &dir, delay);
         let reported = reported.max(in_force);
@@ -218,7 +227,7 @@ fn two_hundred_sigkills_during_store_writes_leave_the_old_or_the_new_version() {
         in_force = version;
     }
     println!(
-        "200 kills in {:.1} s: {kills_old} left the old version, {kills_new} the new one; \
+        "{kills} kills in {:.1} s: {kills_old} left the old version, {kills_new} the new one; \
          {kills_in_write} landed inside a write (before its rename); {in_force} versions \
          written; {} temporary files left by the kills",
         started.elapsed().as_secs_f64(),
@@ -236,9 +245,12 @@ fn two_hundred_sigkills_during_store_writes_leave_the_old_or_the_new_version() {
     );
     // The kills hit the writes: many inside one (a temporary file of the killed child left),
     // many between a rename and its report (the new version in force).
-    assert!(in_force > 100, "only {in_force} versions in 200 runs");
     assert!(
-        kills_in_write >= 20 && kills_new >= 20,
+        in_force > kills / 2,
+        "only {in_force} versions in {kills} runs"
+    );
+    assert!(
+        kills_in_write >= kills / 10 && kills_new >= kills / 10,
         "{kills_in_write} kills inside a write, {kills_new} after a rename: the kills miss the writes"
     );
 }
