@@ -511,8 +511,8 @@ impl LoopClock {
         self.monitor_s = if self.live {
             self.started.elapsed().as_secs_f64()
         } else {
-            match self.recorded_s.as_ref().and_then(|t| t.get(index as usize)) {
-                Some(t) => *t,
+            match &self.recorded_s {
+                Some(times) => crate::store::recording::frame_time_s(times, index, self.fps),
                 None => index as f64 / self.fps,
             }
         };

@@ -35,9 +35,34 @@ pub fn read_timestamps(dir: &Path) -> Result<Option<Vec<f64>>, String> {
     Ok(Some(times))
 }
 
+/// The time of frame `index` of a recording with these `times` (one per frame, from
+/// [`read_timestamps`]), s: its own line's, and beyond the last line the last time plus
+/// `1 / fps` a frame, so the clock never goes back (`index / fps` could, after a recording that
+/// ran slower than its fps).
+pub fn frame_time_s(times: &[f64], index: u64, fps: f64) -> f64 {
+    match times.get(index as usize) {
+        Some(t) => *t,
+        None => match times.last() {
+            Some(last) => last + (index + 1 - times.len() as u64) as f64 / fps,
+            None => index as f64 / fps,
+        },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Frames beyond timestamps.csv go on from its last time, never back.
+    #[test]
+    fn frames_beyond_the_recorded_times_go_on_from_the_last_one() {
+        let times = [0.0, 0.5, 100.0];
+        assert_eq!(frame_time_s(&times, 1, 10.0), 0.5);
+        assert_eq!(frame_time_s(&times, 2, 10.0), 100.0);
+        assert!((frame_time_s(&times, 3, 10.0) - 100.1).abs() < 1e-9);
+        assert!((frame_time_s(&times, 5, 10.0) - 100.3).abs() < 1e-9);
+        assert!((frame_time_s(&[], 5, 10.0) - 0.5).abs() < 1e-9);
+    }
 
     #[test]
     fn a_recordings_times_are_read_and_a_bad_file_is_named_with_its_line() {
