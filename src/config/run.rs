@@ -382,13 +382,21 @@ impl RunConfig {
             self.camera.model().height_px,
             self.rigs.rigs()[self.world_rig].name
         );
+        // What the thresholds ask of a view before a reference is established: the run says
+        // it when a component stays short of it, check-config says it up front.
+        let views = self.camera.fps() * self.monitor.window_s;
+        let limit = |t| crate::monitor::establishing_scatter_limit(t, views);
         for c in &self.components {
             s.push_str(&format!(
-                "component {}: rig {}, thresholds {} mm, {} deg\n",
+                "component {}: rig {}, thresholds {} mm, {} deg (a reference needs one view to \
+                 scatter under {:.3} mm, {:.3} deg at {} fps)\n",
                 c.spec.name,
                 self.rigs.rigs()[c.rig_index].name,
                 c.spec.threshold_mm,
-                c.spec.threshold_deg
+                c.spec.threshold_deg,
+                limit(c.spec.threshold_mm),
+                limit(c.spec.threshold_deg),
+                self.camera.fps()
             ));
         }
         match &self.mqtt {
@@ -570,6 +578,13 @@ pub(crate) mod tests {
         assert!(c.state_dir.ends_with("state"));
         assert_eq!(c.components[0].spec.threshold_mm, 1.5);
         assert!(c.describe().contains("component fixture-a: rig fixture-a"));
+        // What the thresholds ask of a view (10 fps default, window 1 s): 0.25 x 1.5 x sqrt(10).
+        assert!(
+            c.describe()
+                .contains("a reference needs one view to scatter under 1.186 mm"),
+            "{}",
+            c.describe()
+        );
         assert!(err(&GOOD.replace("cell-a", "cell/a")).contains("device_id"));
         assert!(
             err(&GOOD.replace("device_id = \"cell-a\"\n", "")).contains("device_id: missing key")

@@ -249,6 +249,17 @@ pub struct Layout {
     pub camera_from_world: Option<Pose>,
 }
 
+/// A reference is established once the window's estimate is this fraction of the thresholds
+/// or better (one view's spread / sqrt(views in the window)).
+pub const ESTABLISH_FRACTION: f64 = 0.25;
+
+/// How much one view may scatter (mm or deg, the same unit as `threshold`) for a reference
+/// to be established, with `views` views in the window: what a user can check a threshold
+/// against before the box runs.
+pub fn establishing_scatter_limit(threshold: f64, views: f64) -> f64 {
+    ESTABLISH_FRACTION * threshold * views.max(1.0).sqrt()
+}
+
 /// The weight of a new window's spread in the noise average.
 const NOISE_AVERAGING: f64 = 0.1;
 
@@ -678,7 +689,9 @@ impl Monitor {
                 // thresholds; one view's noise may well be half a threshold. A component being
                 // moved into place spreads far more and starts the count again.
                 let n = (cur.count as f64).sqrt();
-                if cur.spread_mm / n > 0.25 * mm || cur.spread_deg / n > 0.25 * deg {
+                if cur.spread_mm / n > ESTABLISH_FRACTION * mm
+                    || cur.spread_deg / n > ESTABLISH_FRACTION * deg
+                {
                     c.track.pending_since_s = None;
                     continue;
                 }
