@@ -12,7 +12,7 @@
 
 use super::{ApplianceCore, CoreError, Effect, LogLevel, Now, Publish, Qos};
 use crate::calibrate::record::CalibrationRecord;
-use crate::publish::discovery::discovery_messages;
+use crate::publish::discovery::{discovery_messages, Watched};
 use crate::publish::{rfc3339, ComponentStatePayload, RobotStatePayload, StatsPayload};
 
 /// What the MQTT link reports.
@@ -214,7 +214,11 @@ impl ApplianceCore {
                 .iter()
                 .map(|c| c.name.clone())
                 .collect();
-            for m in discovery_messages(&prefix, &self.topics, &self.options.device_id, &names) {
+            let watched = Watched {
+                components: &names,
+                robot: self.options.robot_watch.is_some(),
+            };
+            for m in discovery_messages(&prefix, &self.topics, &self.options.device_id, watched) {
                 self.publish(m.topic, m.payload.into_bytes(), true, None);
             }
         }
