@@ -285,6 +285,22 @@ impl Rig {
         Rig::new(name, dictionary, markers)
     }
 
+    /// Three faces of a cube of edge `edge_mm` meeting at one corner, a marker of side
+    /// `marker_mm` centred on each: +z (id `first_id`, "up" +y), +x and +y (upright, "up" +z).
+    /// A camera off the (+x, +y, +z) diagonal sees all three at once, at different angles,
+    /// so the pose holds where one face is seen edge-on: a tool rig for the flange.
+    pub fn three_face(
+        name: &str,
+        dictionary: DictionaryKind,
+        edge_mm: f64,
+        marker_mm: f64,
+        first_id: u32,
+    ) -> Result<Self, VisionError> {
+        let cube = Self::cube(name, dictionary, edge_mm, marker_mm, first_id)?;
+        let markers = cube.markers.into_iter().take(3).collect();
+        Rig::new(name, dictionary, markers)
+    }
+
     /// The paper's 3D gridboard: five 70 mm markers, one flat at the origin facing +z, four
     /// centred 100 mm out along +x, +y, -x, -y (ids `first_id` + 0, 1, 2, 3, 4 in that order).
     /// Each outer marker is tilted 15 deg about the axis through its centre tangent to the

@@ -616,3 +616,187 @@ fn json_objects_keep_their_key_order() {
     );
     assert_eq!(keys(&v["initial"]), ["model", "base", "tool"]);
 }
+
+/// `rig new` designs rigs into a rigs file, keeping what it holds: ids run on from the ones
+/// used, a grid prints, a name or an id already used is refused (exit 2) and the file is left
+/// as it was; the file reads back as the rigs it says.
+#[test]
+fn rig_new_appends_rigs_and_refuses_a_name_or_an_id_in_use() {
+    let dir = scratch_dir("cli_rig_new");
+    let rigs = dir.join("rigs.toml");
+    std::fs::write(&rigs, "# the cell's rigs\n").unwrap();
+    let new = |args: &[&str]| {
+        bin()
+            .args(["rig", "new", "--rigs", s(&rigs)])
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let out = new(&[
+        "--name",
+        "world",
+        "grid",
+        "--cols",
+        "3",
+        "--rows",
+        "2",
+        "--marker-mm",
+        "60",
+        "--gap-mm",
+        "15",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stdout(&out).contains("ids 0..5 of DICT_6X6_250, 210 x 135 mm"),
+        "{}",
+        stdout(&out)
+    );
+    let out = new(&[
+        "--name",
+        "tool",
+        "three-face",
+        "--edge-mm",
+        "50",
+        "--marker-mm",
+        "40",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stdout(&out).contains("ids 6..8"), "{}", stdout(&out));
+    let kept = std::fs::read_to_string(&rigs).unwrap();
+    assert!(kept.starts_with("# the cell's rigs\n"), "{kept}");
+    let read = cellwatch::store::rig_file::read(&rigs).unwrap();
+    let names: Vec<&str> = read.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(names, ["world", "tool"]);
+    assert_eq!(read[0].markers.len(), 6);
+    assert!(read[0].is_planar() && !read[1].is_planar());
+    // The tool rig's three faces are the first three of the cube of the same size.
+    let cube = Rig::cube(
+        "c",
+        DictionaryKind::from_name("DICT_6X6_250").unwrap(),
+        50.0,
+        40.0,
+        6,
+    )
+    .unwrap();
+    for (m, c) in read[1].markers.iter().zip(&cube.markers) {
+        assert_eq!(m.id, c.id);
+        for (p, q) in m.corners_mm.iter().zip(&c.corners_mm) {
+            assert!((p - q).norm() < 1e-6);
+        }
+    }
+    let svg = dir.join("world.svg");
+    assert!(rig_print_board(&rigs, "world", &svg).status.success());
+    for (args, says) in [
+        (
+            vec![
+                "--name",
+                "x",
+                "--first-id",
+                "2",
+                "grid",
+                "--cols",
+                "1",
+                "--rows",
+                "1",
+                "--marker-mm",
+                "40",
+            ],
+            "marker id 2 of DICT_6X6_250 is also used by rig 'world'",
+        ),
+        (
+            vec![
+                "--name",
+                "tool",
+                "grid",
+                "--cols",
+                "1",
+                "--rows",
+                "1",
+                "--marker-mm",
+                "40",
+            ],
+            "two rigs have this name",
+        ),
+        (
+            vec![
+                "--name",
+                "a b",
+                "grid",
+                "--cols",
+                "1",
+                "--rows",
+                "1",
+                "--marker-mm",
+                "40",
+            ],
+            "--name 'a b'",
+        ),
+        (
+            vec![
+                "--name",
+                "y",
+                "grid",
+                "--cols",
+                "0",
+                "--rows",
+                "1",
+                "--marker-mm",
+                "40",
+            ],
+            "--cols 0",
+        ),
+        (
+            vec![
+                "--name",
+                "y",
+                "three-face",
+                "--edge-mm",
+                "30",
+                "--marker-mm",
+                "40",
+            ],
+            "--marker-mm",
+        ),
+        (
+            vec![
+                "--name",
+                "y",
+                "--first-id",
+                "249",
+                "grid",
+                "--cols",
+                "2",
+                "--rows",
+                "1",
+                "--marker-mm",
+                "40",
+            ],
+            "is not in DICT_6X6_250",
+        ),
+    ] {
+        let out = new(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
+        assert!(stderr(&out).contains(says), "{args:?}: {}", stderr(&out));
+        assert_eq!(
+            std::fs::read_to_string(&rigs).unwrap(),
+            kept,
+            "{args:?} changed the file"
+        );
+    }
+}
+
+fn rig_print_board(rigs: &Path, board: &str, out: &Path) -> Output {
+    bin()
+        .args([
+            "rig",
+            "print",
+            "--rigs",
+            s(rigs),
+            "--board",
+            board,
+            "--out",
+            s(out),
+        ])
+        .output()
+        .unwrap()
+}
