@@ -11,7 +11,7 @@ fuzz_target!(|data: &[u8]| {
         return;
     };
     let robot = RobotModel::preset("ur3").expect("ur3 preset");
-    let _ = (log.pose_count(), log.has_orientations());
+    let _ = (log.stop_count(), log.has_orientations());
     if log.check_joint_count(robot.dof(), "ur3").is_ok() {
         let _ = cellwatch::solve::observations(&robot, &log.measurements);
     }
