@@ -237,55 +237,24 @@ fn check_stops(measurements: &[Measurement], lines: &[u64], path: &str) -> Resul
             });
         }
     }
-    // Exact repeats: rows sorted by a fingerprint of their values, equal fingerprints compared.
-    let bits = |m: &Measurement| {
-        std::iter::once(m.stop as u64)
-            .chain(m.position_mm.iter().map(|v| v.to_bits()))
-            .chain(
-                m.rotation
-                    .iter()
-                    .flat_map(|r| r.iter().map(|v| v.to_bits())),
-            )
-            .chain(m.q_rad.iter().map(|v| v.to_bits()))
-            .collect::<Vec<u64>>()
-    };
-    let fingerprint = |m: &Measurement| {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        let mut mix = |v: u64| h = (h ^ v).wrapping_mul(0x0000_0100_0000_01b3).rotate_left(29);
-        mix(m.stop as u64);
-        m.position_mm.iter().for_each(|v| mix(v.to_bits()));
-        m.q_rad.iter().for_each(|v| mix(v.to_bits()));
-        h
-    };
-    let mut order: Vec<(u64, usize)> = measurements
-        .iter()
-        .enumerate()
-        .map(|(i, m)| (fingerprint(m), i))
-        .collect();
-    order.sort_unstable();
-    let mut repeat: Option<(usize, usize)> = None; // (later, earlier), the earliest later row
-    for group in order.chunk_by(|a, b| a.0 == b.0).filter(|g| g.len() > 1) {
-        for (k, &(_, later)) in group.iter().enumerate() {
-            let earlier = group[..k]
-                .iter()
-                .map(|&(_, e)| e)
-                .find(|&e| bits(&measurements[e]) == bits(&measurements[later]));
-            if let Some(earlier) = earlier {
-                if repeat.is_none_or(|(l, _)| later < l) {
-                    repeat = Some((later, earlier));
-                }
-            }
+    // Repeats: two rows the native log would write alike are one measurement written twice
+    // (rows that differ only beyond its precision, or in columns it does not keep, included),
+    // so a log reads back as itself once written (`write_native`).
+    let with_rotation = native_with_rotation(measurements);
+    let mut first_of: std::collections::HashMap<Vec<i64>, usize> =
+        std::collections::HashMap::with_capacity(measurements.len());
+    for (i, m) in measurements.iter().enumerate() {
+        if let Some(&earlier) = first_of.get(&native_values(m, with_rotation)) {
+            return Err(LogError::Row {
+                path: path.into(),
+                line: lines[i],
+                message: format!(
+                    "repeats line {} (the same to 1e-6 mm and 1e-12, as a native log keeps it): one measurement written twice would count twice; remove the copy",
+                    lines[earlier]
+                ),
+            });
         }
-    }
-    if let Some((later, earlier)) = repeat {
-        return Err(LogError::Row {
-            path: path.into(),
-            line: lines[later],
-            message: format!(
-                "repeats line {} exactly: one measurement written twice would count twice; remove the copy",
-                lines[earlier]
-            ),
-        });
+        first_of.insert(native_values(m, with_rotation), i);
     }
     Ok(())
 }
@@ -522,7 +491,7 @@ fn angle_rad(value: f64) -> Result<f64, OutOfRange> {
 pub fn write_native(measurements: &[Measurement]) -> String {
     use std::fmt::Write;
     let joints = measurements.first().map_or(0, |m| m.q_rad.len());
-    let with_rotation = measurements.iter().all(|m| m.rotation.is_some());
+    let with_rotation = native_with_rotation(measurements);
     let mut out = String::from("pose,x_mm,y_mm,z_mm");
     if with_rotation {
         out.push_str(",qw,qx,qy,qz");
@@ -532,18 +501,66 @@ pub fn write_native(measurements: &[Measurement]) -> String {
     }
     out.push('\n');
     for m in measurements {
-        let p = m.position_mm;
-        let _ = write!(out, "{},{:.6},{:.6},{:.6}", m.stop, p.x, p.y, p.z);
-        if let (true, Some(r)) = (with_rotation, m.rotation) {
-            let q = nalgebra::UnitQuaternion::from_matrix(&r);
-            let _ = write!(out, ",{:.12},{:.12},{:.12},{:.12}", q.w, q.i, q.j, q.k);
-        }
-        for q in &m.q_rad {
-            let _ = write!(out, ",{q:.12}");
-        }
+        native_row(m, with_rotation, &mut out);
         out.push('\n');
     }
     out
+}
+
+/// Whether a native log of these measurements has the orientation columns: when every row has
+/// an orientation.
+fn native_with_rotation(measurements: &[Measurement]) -> bool {
+    measurements.iter().all(|m| m.rotation.is_some())
+}
+
+/// Decimal places of a native log: positions (mm), then quaternions and joints.
+const POSITION_DECIMALS: u32 = 6;
+const ANGLE_DECIMALS: u32 = 12;
+
+/// A row of a native log as the integers it writes: the stop, the position in 1e-6 mm, the
+/// quaternion (w, x, y, z) and the joints in 1e-12. Two rows are written alike exactly when
+/// these are equal (the text is made from them), which is what a repeat is.
+fn native_values(m: &Measurement, with_rotation: bool) -> Vec<i64> {
+    let fixed = |v: f64, decimals: u32| (v * 10f64.powi(decimals as i32)).round() as i64;
+    let mut values = Vec::with_capacity(8 + m.q_rad.len());
+    values.push(m.stop as i64);
+    values.extend(m.position_mm.iter().map(|v| fixed(*v, POSITION_DECIMALS)));
+    if let (true, Some(r)) = (with_rotation, m.rotation) {
+        let q = nalgebra::UnitQuaternion::from_matrix(&r);
+        values.extend([q.w, q.i, q.j, q.k].map(|v| fixed(v, ANGLE_DECIMALS)));
+    }
+    values.extend(m.q_rad.iter().map(|v| fixed(*v, ANGLE_DECIMALS)));
+    values
+}
+
+/// One row of a native log, without its newline (see [`native_values`]).
+fn native_row(m: &Measurement, with_rotation: bool, out: &mut String) {
+    use std::fmt::Write;
+    let values = native_values(m, with_rotation);
+    let decimal = |out: &mut String, n: i64, decimals: u32| {
+        let unit = 10u64.pow(decimals);
+        let sign = if n < 0 { "-" } else { "" };
+        let a = n.unsigned_abs();
+        let _ = write!(
+            out,
+            ",{sign}{}.{:0width$}",
+            a / unit,
+            a % unit,
+            width = decimals as usize
+        );
+    };
+    let _ = write!(out, "{}", values[0]);
+    for (k, v) in values[1..].iter().enumerate() {
+        decimal(
+            out,
+            *v,
+            if k < 3 {
+                POSITION_DECIMALS
+            } else {
+                ANGLE_DECIMALS
+            },
+        );
+    }
 }
 
 #[cfg(test)]
@@ -633,7 +650,10 @@ mod tests {
         )
         .unwrap_err()
         .to_string();
-        assert!(e.starts_with("t.csv:4: repeats line 2 exactly"), "{e}");
+        assert!(
+            e.starts_with("t.csv:4: repeats line 2 (the same to 1e-6 mm"),
+            "{e}"
+        );
         let log = MeasurementLog::parse(
             b"pose,x_mm,y_mm,z_mm,q1\n0,1,2,3,0.5\n0,1,2,3.1,0.5\n1,1,2,3,0.6\n",
             "t.csv",

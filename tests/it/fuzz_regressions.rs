@@ -93,3 +93,29 @@ fn fuzz_config_naming_a_fifo_is_an_error_not_a_hang() {
         }
     }
 }
+
+/// Found by the `measurement_log` target (6 inputs in its 1800 s run on the final code of
+/// this stop, all this property): a log whose rows differ only beyond the native log's
+/// precision (q2 3.162619238052 and 3.16261923805215 rad), or only in a column it does not
+/// keep (`q31` after `q1,q2`), parsed as distinct measurements, and `write_native` then wrote
+/// them alike, which the reader refuses as a repeat. A repeat is now what the native log
+/// would write alike, so such a log is refused when read and every log that reads is
+/// written back readably.
+#[test]
+fn fuzz_rows_alike_to_the_native_precision_are_one_measurement_written_twice() {
+    let text = "pose,x_mm,y_mm,z_mm,q1,q2,q31\n\
+                0,421.710680,163.619198,-0.420017,4.955166207090,3.055347854707,0.9\n\
+                1,458.190698,-19.809416,-137.241149,4.993978612629,3.162619238052,0.1\n\
+                1,458.190698,-19.809416,-137.241149,4.993978612629,3.16261923805215,7\n";
+    let e = MeasurementLog::parse(text.as_bytes(), "log.csv")
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("log.csv:4: repeats line 3"), "{e}");
+    // Rows apart by more than the precision stay two measurements, and read back as such.
+    let apart = text.replace("3.16261923805215,7", "3.162619238062,7");
+    let log = MeasurementLog::parse(apart.as_bytes(), "log.csv").unwrap();
+    let written = write_native(&log.measurements);
+    let again = MeasurementLog::parse(written.as_bytes(), "rewritten.csv")
+        .unwrap_or_else(|e| panic!("{e}\n{written}"));
+    assert_eq!(again.measurements.len(), 3);
+}
