@@ -241,10 +241,23 @@ fn check_stops(measurements: &[Measurement], lines: &[u64], path: &str) -> Resul
     // (rows that differ only beyond its precision, or in columns it does not keep, included),
     // so a log reads back as itself once written (`write_native`).
     let with_rotation = native_with_rotation(measurements);
-    let mut first_of: std::collections::HashMap<Vec<i64>, usize> =
+    // Keyed without the orientation (a quaternion from a matrix is the costly part); rows
+    // alike in everything else are compared with it.
+    let mut alike: std::collections::HashMap<Vec<i64>, Vec<usize>> =
         std::collections::HashMap::with_capacity(measurements.len());
     for (i, m) in measurements.iter().enumerate() {
-        if let Some(&earlier) = first_of.get(&native_values(m, with_rotation)) {
+        let rows = alike.entry(native_values(m, false)).or_default();
+        let earlier = match (with_rotation, rows.first()) {
+            (_, None) => None,
+            (false, Some(&e)) => Some(e),
+            (true, Some(_)) => {
+                let full = native_values(m, true);
+                rows.iter()
+                    .copied()
+                    .find(|&e| native_values(&measurements[e], true) == full)
+            }
+        };
+        if let Some(earlier) = earlier {
             return Err(LogError::Row {
                 path: path.into(),
                 line: lines[i],
@@ -254,7 +267,7 @@ fn check_stops(measurements: &[Measurement], lines: &[u64], path: &str) -> Resul
                 ),
             });
         }
-        first_of.insert(native_values(m, with_rotation), i);
+        rows.push(i);
     }
     Ok(())
 }
