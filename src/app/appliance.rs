@@ -277,7 +277,8 @@ impl Appliance {
     }
 }
 
-fn unix_now_s() -> f64 {
+/// The wall clock, Unix s (the shell's; the core is handed it in `Now`).
+pub(crate) fn unix_now_s() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0.0, |d| d.as_secs_f64())

@@ -15,11 +15,11 @@
 //!
 //! Must not touch: the monitor's decisions, payload formats, rumqttc.
 
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use sha2::{Digest, Sha256};
 
-use crate::app::appliance::{Appliance, ApplianceError};
+use crate::app::appliance::{unix_now_s, Appliance, ApplianceError};
 use crate::app::controls::Controls;
 use crate::app::robot_cell::RobotCell;
 use crate::app::service::{Service, StopSignal};
@@ -118,12 +118,6 @@ impl std::fmt::Display for RunSummary {
         }
         writeln!(f)
     }
-}
-
-fn unix_now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// Opens the configured frame source; a `sim:` cell renders its robot at the joints in
