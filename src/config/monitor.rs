@@ -11,6 +11,7 @@ use crate::monitor::MonitorOptions;
 #[serde(deny_unknown_fields)]
 pub(super) struct RawMonitor {
     pub(super) window_s: Option<Spanned<f64>>,
+    pub(super) min_views: Option<Spanned<f64>>,
     pub(super) persist_s: Option<Spanned<f64>>,
     pub(super) missing_after_s: Option<Spanned<f64>>,
     pub(super) hysteresis: Option<Spanned<f64>>,
@@ -64,6 +65,24 @@ pub(super) fn monitor(
     };
     let o = MonitorOptions {
         window_s: get(&r.window_s, "window_s", d.window_s, 0.05, 60.0)?,
+        min_views: match &r.min_views {
+            None => d.min_views,
+            Some(s) => {
+                let max = crate::monitor::window::WINDOW_CAPACITY;
+                // A float, so a wrong value (2.5) is named with its key as the others are.
+                let v = *s.get_ref();
+                Some(v)
+                    .filter(|v| v.fract() == 0.0 && (1.0..=max as f64).contains(v))
+                    .map(|v| v as usize)
+                    .ok_or_else(|| {
+                        cfg.key_error_at(
+                            "[monitor] min_views",
+                            s.span().start,
+                            format!("{} must be a whole number in 1..={max}", s.get_ref()),
+                        )
+                    })?
+            }
+        },
         persist_s: get(&r.persist_s, "persist_s", d.persist_s, 0.0, 3600.0)?.max(1e-6),
         missing_after_s: get(
             &r.missing_after_s,

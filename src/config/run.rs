@@ -33,6 +33,7 @@
 //!
 //! [monitor]                            # defaults shown (crate::monitor::MonitorOptions)
 //! window_s = 1.0
+//! min_views = 8
 //! persist_s = 0.4
 //! missing_after_s = 30.0
 //! hysteresis = 0.6
@@ -384,7 +385,7 @@ impl RunConfig {
         );
         // What the thresholds ask of a view before a reference is established: the run says
         // it when a component stays short of it, check-config says it up front.
-        let views = self.camera.fps() * self.monitor.window_s;
+        let views = crate::monitor::views_in_window(&self.monitor, self.camera.fps());
         let limit = |t| crate::monitor::establishing_scatter_limit(t, views);
         for c in &self.components {
             s.push_str(&format!(
@@ -609,6 +610,15 @@ pub(crate) mod tests {
             err(&format!("{GOOD}command_key_file = \"missing.key\"\n")).contains("no such file")
         );
         assert!(err(&format!("{GOOD}[monitor]\npersist_s = 1e9\n")).contains("[monitor] persist_s"));
+        for bad in ["0", "65", "-3"] {
+            let e = err(&format!("{GOOD}[monitor]\nmin_views = {bad}\n"));
+            assert!(
+                e.contains("[monitor] min_views") && e.contains("1..=64"),
+                "{e}"
+            );
+        }
+        let e = err(&format!("{GOOD}[monitor]\nmin_views = 2.5\n"));
+        assert!(e.contains("min_views"), "{e}");
         let e = err(&format!("{GOOD}[monitor]\nmax_view_sigma_mm = 0.0\n"));
         assert!(
             e.contains("[monitor] max_view_sigma_mm") && e.contains("0.01"),

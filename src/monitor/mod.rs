@@ -6,8 +6,9 @@
 //! What it tracks:
 //! - each component's pose in the world frame b, world_from_component = inverse(camera_from_world)
 //!   * camera_from_component, from the same frame where the world rig is seen (otherwise with
-//!   the last known camera_from_world: the camera is fixed), filtered over `window_s` by the
-//!   per-axis median (`window`); a rig seen by only some of its markers still gives a pose;
+//!   the last known camera_from_world: the camera is fixed), filtered over `window_s` (and at
+//!   least `min_views` views, so a slow frame rate does not make it noisier) by the per-axis
+//!   median (`window`); a rig seen by only some of its markers still gives a pose;
 //! - the camera itself (camera_from_world), so a bumped camera is told apart from a moved world
 //!   rig.
 //!
@@ -59,6 +60,11 @@ pub type Events = heapless::Vec<MonitorEvent, MAX_EVENTS_PER_STEP>;
 pub struct MonitorOptions {
     /// Span of the median filter, s (default 1.0: at 10 fps ten views).
     pub window_s: f64,
+    /// Fewest views the filter holds (default 8): at a frame rate below `min_views / window_s`
+    /// (a slow core, a loaded box) it reaches back for the last `min_views` views, up to
+    /// [`REACH_WINDOWS`] windows, so its estimate is as steady as at the nominal rate and the
+    /// noise does not cross a threshold a faster box holds; a move is then told later.
+    pub min_views: usize,
     /// How long a change must last before it is an event, s (default 0.4; with the filter a
     /// move is told within 1 s: the median follows a move after half the window).
     pub persist_s: f64,
@@ -82,6 +88,7 @@ impl Default for MonitorOptions {
     fn default() -> Self {
         MonitorOptions {
             window_s: 1.0,
+            min_views: 8,
             persist_s: 0.4,
             missing_after_s: 30.0,
             hysteresis: 0.6,
@@ -119,6 +126,12 @@ impl MonitorOptions {
             }
         };
         positive("window_s", self.window_s)?;
+        if !(1..=window::WINDOW_CAPACITY).contains(&self.min_views) {
+            return Err(MonitorError::Option {
+                field: "min_views",
+                message: format!("{} must be 1..={}", self.min_views, window::WINDOW_CAPACITY),
+            });
+        }
         positive("persist_s", self.persist_s)?;
         positive("missing_after_s", self.missing_after_s)?;
         positive("establish_s", self.establish_s)?;
@@ -260,6 +273,16 @@ pub fn establishing_scatter_limit(threshold: f64, views: f64) -> f64 {
     ESTABLISH_FRACTION * threshold * views.max(1.0).sqrt()
 }
 
+/// How far back, in windows (`window_s`), the filter reaches for its `min_views` views.
+pub const REACH_WINDOWS: f64 = 10.0;
+
+/// How many views the filter holds at `fps` frames per s: the span's, or `min_views` where
+/// the span holds fewer (as many as [`REACH_WINDOWS`] windows give).
+pub fn views_in_window(options: &MonitorOptions, fps: f64) -> f64 {
+    let span = fps * options.window_s;
+    span.max((options.min_views as f64).min(span * REACH_WINDOWS))
+}
+
 /// The weight of a new window's spread in the noise average.
 const NOISE_AVERAGING: f64 = 0.1;
 
@@ -278,12 +301,16 @@ struct Track {
 }
 
 impl Track {
-    fn update(&mut self, now_s: f64, sample: Option<Pose>, window_s: f64) {
+    fn update(&mut self, now_s: f64, sample: Option<Pose>, o: &MonitorOptions) {
         if let Some(pose) = sample {
             self.window.push(now_s, pose);
             self.last_seen_s = Some(now_s);
         }
-        self.window.drop_before(now_s - window_s);
+        self.window.drop_before_keeping(
+            now_s - o.window_s,
+            o.min_views,
+            now_s - REACH_WINDOWS * o.window_s,
+        );
         let anchor = match (&self.reference, &sample) {
             (Some(r), _) => r.rotation,
             (None, Some(p)) => p.rotation,
@@ -545,7 +572,7 @@ impl Monitor {
         let mut events = Events::new();
 
         // The camera first: components are placed with its pose.
-        self.camera.update(now, view.camera_from_world, o.window_s);
+        self.camera.update(now, view.camera_from_world, &o);
         if let Some(p) = view.camera_from_world {
             self.camera_last = Some(p);
         }
@@ -558,7 +585,7 @@ impl Monitor {
                 (Some(c_from_comp), Some(c_from_w)) => Some(c_from_w.inverse() * c_from_comp),
                 _ => None,
             };
-            c.track.update(now, sample, o.window_s);
+            c.track.update(now, sample, &o);
         }
 
         self.step_camera(now, &o, &mut events);

@@ -104,12 +104,24 @@ fn run(
     scene: &mut Scene,
     t0_s: f64,
     seconds: f64,
+    change: impl FnMut(f64, &mut Scene),
+) -> Vec<MonitorEvent> {
+    run_at(monitor, scene, t0_s, seconds, FPS, change)
+}
+
+/// [`run`] at `fps` frames per s.
+fn run_at(
+    monitor: &mut Monitor,
+    scene: &mut Scene,
+    t0_s: f64,
+    seconds: f64,
+    fps: f64,
     mut change: impl FnMut(f64, &mut Scene),
 ) -> Vec<MonitorEvent> {
     let mut all = Vec::new();
-    let frames = (seconds * FPS).round() as usize;
+    let frames = (seconds * fps).round() as usize;
     for k in 0..frames {
-        let t = t0_s + k as f64 / FPS;
+        let t = t0_s + k as f64 / fps;
         change(t, scene);
         let (world, comps) = scene.view();
         let events = monitor.step(
@@ -369,5 +381,54 @@ fn no_event_over_a_million_steps_at_three_times_the_rendered_noise() {
         "{} events: {:?}",
         events.len(),
         &kinds(&events)[..events.len().min(10)]
+    );
+}
+
+#[test]
+fn a_box_at_a_quarter_of_the_frame_rate_is_no_noisier_and_still_tells_a_move() {
+    // The noise of the million-step test, but 2.5 frames per s (a slow core, or a box under
+    // load, processing a quarter of a 10 fps camera's frames) for three hours. With a filter
+    // of one second's views (min_views = 1, as before it existed) that is two or three
+    // views, and the noise crosses the 1.5 mm threshold now and then: false alarms.
+    let hours = 3.0 * 3600.0;
+    let one_second = MonitorOptions {
+        min_views: 1,
+        ..MonitorOptions::default()
+    };
+    let mut scene = Scene::new(0.8, 0.13);
+    let mut m = Monitor::new(one_second, specs(), Some(&layout_of(&scene))).unwrap();
+    let false_alarms = run_at(&mut m, &mut scene, 0.0, hours, 2.5, |_, _| {});
+    assert!(
+        false_alarms.iter().any(|e| e.kind == EventKind::Moved),
+        "the case is no test: {:?}",
+        kinds(&false_alarms)
+    );
+    // The default filter reaches back for 8 views: quiet.
+    let mut scene = Scene::new(0.8, 0.13);
+    let mut m = Monitor::new(MonitorOptions::default(), specs(), Some(&layout_of(&scene))).unwrap();
+    let events = run_at(&mut m, &mut scene, 0.0, hours, 2.5, |_, _| {});
+    assert!(
+        events.is_empty(),
+        "{} events: {:?} (with one second's views: {})",
+        events.len(),
+        &kinds(&events)[..events.len().min(10)],
+        false_alarms.len()
+    );
+    // A 3 mm move is told, later than at 10 fps (the median follows once half the 8 views
+    // are new) but within 3 s.
+    let start = hours;
+    let events = run_at(&mut m, &mut scene, start, 20.0, 2.5, |t, s| {
+        if (t - (start + 2.0)).abs() < 1e-9 {
+            s.world_from_component[1] =
+                Pose::from_parts(Translation3::new(3.0, 0.0, 0.0), UnitQuaternion::identity())
+                    * s.world_from_component[1];
+        }
+    });
+    assert_eq!(kinds(&events), vec![(EventKind::Moved, Some(1))]);
+    let after_s = events[0].at_s - (start + 2.0);
+    assert!(after_s <= 3.0, "told {after_s} s after the move");
+    println!(
+        "2.5 fps, 3 h: {} false alarms with one second's views, none with 8; a 3 mm move told after {after_s:.1} s",
+        false_alarms.iter().filter(|e| e.kind == EventKind::Moved).count()
     );
 }

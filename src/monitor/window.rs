@@ -56,6 +56,24 @@ impl Window {
         }
     }
 
+    /// Drops samples older than `t_s`, except that while the newest sample is not older, the
+    /// newest `keep` samples stay as long as they are not older than `oldest_s`. At a low frame
+    /// rate the window so reaches back for enough views that its estimate is as steady as at
+    /// the nominal rate; a window whose newest view is old empties as [`Window::drop_before`].
+    pub fn drop_before_keeping(&mut self, t_s: f64, keep: usize, oldest_s: f64) {
+        if self.samples.back().is_none_or(|s| s.t_s < t_s) {
+            self.samples.clear();
+            return;
+        }
+        while self
+            .samples
+            .front()
+            .is_some_and(|s| s.t_s < t_s && (self.samples.len() > keep || s.t_s < oldest_s))
+        {
+            self.samples.pop_front();
+        }
+    }
+
     pub fn clear(&mut self) {
         self.samples.clear();
     }
@@ -175,6 +193,34 @@ mod tests {
         assert!((s.span_s - 0.8).abs() < 1e-12);
         w.drop_before(0.45);
         assert_eq!(w.len(), 4);
+    }
+
+    #[test]
+    fn a_slow_window_keeps_its_newest_views_within_the_reach() {
+        let mut w = Window::default();
+        // One view every 0.5 s: a 1 s window holds 2; keeping 8 within 10 s holds 8.
+        for i in 0..30 {
+            w.push(i as f64 * 0.5, Pose::identity());
+        }
+        w.drop_before_keeping(14.5 - 1.0, 8, 14.5 - 10.0);
+        assert_eq!(w.len(), 8);
+        // Within the span there are more than 8: the span decides.
+        let mut fast = Window::default();
+        for i in 0..30 {
+            fast.push(i as f64 * 0.05, Pose::identity());
+        }
+        fast.drop_before_keeping(0.475, 8, 1.45 - 10.0);
+        assert_eq!(fast.len(), 20);
+        // The reach bounds what is kept: one view every 5 s keeps 3 within 10 s.
+        let mut sparse = Window::default();
+        for i in 0..10 {
+            sparse.push(i as f64 * 5.0, Pose::identity());
+        }
+        sparse.drop_before_keeping(45.0 - 1.0, 8, 45.0 - 10.0);
+        assert_eq!(sparse.len(), 3);
+        // No view within the span: nothing is seen.
+        sparse.drop_before_keeping(47.0 - 1.0, 8, 47.0 - 10.0);
+        assert!(sparse.is_empty());
     }
 
     #[test]
