@@ -3,40 +3,67 @@
 //! in progress), and the LED shows what the appliance says it should (running, alarm,
 //! recalibrating, fault, how the last recalibration ended).
 //!
-//! The button is read when the loop ticks (with every frame and every 100 ms while the loop
-//! waits), so a press is seen at that rate: a 3 s hold is always seen; a tap shorter than the
-//! tick may be missed. A button or LED that fails to read or write is reported once and tried
-//! again at the next tick: the box goes on watching without it.
+//! The box's button is read on a thread of its own every 10 ms ([`Controls::threaded`],
+//! `button_thread`), so a press is timed the same however slowly the loop goes (a frame can
+//! take most of a second on a slow core); its presses are acted on when the loop ticks (with
+//! every frame and every 100 ms while the loop waits). [`Controls::new`] reads the button when
+//! the loop ticks instead, for a caller whose time is injected (a test stepping frames): a
+//! press is then timed at the tick's rate. A button or LED that fails to read or write is
+//! reported once and tried again: the box goes on watching without it.
 //!
 //! Must not touch: GPIO lines (`hw`), what a press means beyond the appliance's calls, time
 //! sources (`now_ms` comes in).
 
 use crate::app::appliance::{Appliance, ApplianceError};
+use crate::app::button_thread::{ButtonNews, ButtonThread};
 use crate::appliance::{LogLevel, Now};
 use crate::hw::{Blinker, Button, Indication, Led, Press, PressClassifier};
 use crate::protocol::recalibration::{Input, Trigger};
 
 /// The button with its classifier, the LED with its blinker.
 pub struct Controls {
-    button: Option<(Box<dyn Button>, PressClassifier)>,
+    button: Option<ButtonInput>,
     led: Option<(Box<dyn Led>, Blinker)>,
     /// A failure already reported (button, LED), until the part works again.
     button_failed: bool,
     led_failed: bool,
 }
 
+/// Where presses come from.
+enum ButtonInput {
+    /// Read at each tick, timed by the tick's `now_ms`.
+    Polled(Box<dyn Button>, PressClassifier),
+    /// Read and timed on its own thread.
+    Thread(ButtonThread),
+}
+
 impl Controls {
-    /// `button` with its debounce (ms); either part may be absent (no GPIO configured).
+    /// `button` with its debounce (ms), read at each tick; either part may be absent (no GPIO
+    /// configured).
     pub fn new(
         button: Option<(Box<dyn Button>, u64)>,
         led: Option<Box<dyn Led>>,
         now_ms: u64,
     ) -> Controls {
         Controls {
-            button: button.map(|(b, debounce_ms)| (b, PressClassifier::new(debounce_ms))),
+            button: button
+                .map(|(b, debounce_ms)| ButtonInput::Polled(b, PressClassifier::new(debounce_ms))),
             led: led.map(|l| (l, Blinker::new(Indication::Running, now_ms))),
             button_failed: false,
             led_failed: false,
+        }
+    }
+
+    /// The button read on its own thread (the box's: see the module docs), the LED; either
+    /// may be absent.
+    pub fn threaded(
+        button: Option<ButtonThread>,
+        led: Option<Box<dyn Led>>,
+        now_ms: u64,
+    ) -> Controls {
+        Controls {
+            button: button.map(ButtonInput::Thread),
+            ..Controls::new(None, led, now_ms)
         }
     }
 
@@ -53,22 +80,37 @@ impl Controls {
         now_ms: u64,
         now: Now,
     ) -> Result<(), ApplianceError> {
-        if let Some((button, classifier)) = self.button.as_mut() {
-            match button.level() {
-                Ok(pressed) => {
-                    self.button_failed = false;
-                    match classifier.step(now_ms, pressed) {
-                        Some(Press::Short) => app.step(|core| core.acknowledge(now)),
-                        Some(Press::Long) if app.core().is_recalibrating() => app.step(|core| {
-                            core.recalibration_input(now, Input::Cancel(Trigger::Button))
-                        })?,
-                        Some(Press::Long) => app.step(|core| {
-                            core.recalibration_input(now, Input::Start(Trigger::Button))
-                        })?,
-                        None => {}
-                    }
+        let mut news: heapless::Vec<ButtonNews, 8> = heapless::Vec::new();
+        match self.button.as_mut() {
+            None => {}
+            Some(ButtonInput::Polled(button, classifier)) => {
+                let n = match button.level() {
+                    Ok(pressed) => classifier.step(now_ms, pressed).map(ButtonNews::Press),
+                    Err(e) => Some(ButtonNews::Failed(e)),
+                };
+                if !matches!(n, Some(ButtonNews::Failed(_))) && self.button_failed {
+                    let _ = news.push(ButtonNews::Works);
                 }
-                Err(e) => {
+                let _ = news.extend(n);
+            }
+            Some(ButtonInput::Thread(thread)) => {
+                // A few presses at most between two ticks; what would not fit waits.
+                for n in thread.take().take(news.capacity()) {
+                    let _ = news.push(n);
+                }
+            }
+        }
+        for n in news {
+            match n {
+                ButtonNews::Press(Press::Short) => app.step(|core| core.acknowledge(now)),
+                ButtonNews::Press(Press::Long) if app.core().is_recalibrating() => {
+                    app.step(|core| core.recalibration_input(now, Input::Cancel(Trigger::Button)))?
+                }
+                ButtonNews::Press(Press::Long) => {
+                    app.step(|core| core.recalibration_input(now, Input::Start(Trigger::Button)))?
+                }
+                ButtonNews::Works => self.button_failed = false,
+                ButtonNews::Failed(e) => {
                     if !self.button_failed {
                         app.note(LogLevel::Warn, &format!("button: {e}; trying again"));
                         self.button_failed = true;

@@ -3,6 +3,7 @@
 //! prints nothing (only `main` does).
 
 pub mod appliance;
+pub mod button_thread;
 pub mod calibrate;
 pub mod controls;
 pub mod measure;

@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 use sha2::{Digest, Sha256};
 
 use crate::app::appliance::{unix_now_s, Appliance, ApplianceError};
+use crate::app::button_thread::ButtonThread;
 use crate::app::controls::Controls;
 use crate::app::robot_cell::RobotCell;
 use crate::app::service::{Service, StopSignal};
@@ -175,7 +176,16 @@ fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
         .button
         .as_ref()
         .and_then(|b| match GpioButton::open(&b.line) {
-            Ok(gpio) => Some((Box::new(gpio) as Box<dyn crate::hw::Button>, b.debounce_ms)),
+            Ok(gpio) => match ButtonThread::spawn(Box::new(gpio), b.debounce_ms) {
+                Ok(thread) => Some(thread),
+                Err(e) => {
+                    app.note(
+                        LogLevel::Warn,
+                        &format!("[button]: cannot start its thread: {e}; running without the button"),
+                    );
+                    None
+                }
+            },
             Err(e) => {
                 app.note(
                     LogLevel::Warn,
@@ -197,7 +207,7 @@ fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
                 None
             }
         });
-    Controls::new(button, led, now_ms)
+    Controls::threaded(button, led, now_ms)
 }
 
 fn link_options(

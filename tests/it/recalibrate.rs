@@ -14,6 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
+use cellwatch::app::button_thread::ButtonThread;
 use cellwatch::app::controls::Controls;
 use cellwatch::app::run::{run_with_controls, RunSummary};
 use cellwatch::app::service::StopSignal;
@@ -214,7 +215,9 @@ impl InProcess {
                 .with_ansi(false)
                 .finish();
             tracing::subscriber::with_default(subscriber, || {
-                let controls = Controls::new(Some((Box::new(button), 10)), None, 0);
+                // As the box reads it: on its own thread, timed however slow the frames.
+                let button = ButtonThread::spawn(Box::new(button), 10).expect("button thread");
+                let controls = Controls::threaded(Some(button), None, 0);
                 run_with_controls(&config, false, &stop2, Some(controls)).map_err(|e| e.to_string())
             })
         });
