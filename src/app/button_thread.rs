@@ -129,7 +129,7 @@ mod tests {
             vec![ButtonNews::Press(Press::Long)]
         );
         thread::sleep(Duration::from_millis(200)); // the release holds beyond the debounce
-        // A short one.
+                                                   // A short one.
         press.press();
         thread::sleep(Duration::from_millis(300));
         press.release();

@@ -75,6 +75,7 @@ impl ApplianceCore {
         }
         for i in 0..self.monitor.component_count() {
             self.watch_establishment(i);
+            self.watch_detectability(i);
             let status = self.monitor.state(i).map(|s| s.status.as_str());
             if status != self.last_status[i]
                 || now.monitor_s - self.last_state_publish_s[i] >= self.options.state_interval_s
@@ -154,6 +155,61 @@ impl ApplianceCore {
         self.log(LogLevel::Warn, format!("{}: {note}", spec.name));
         self.not_established[i] = Some(note);
         self.publish_component_state(i);
+    }
+
+    /// A component whose thresholds have been below the smallest move its views can tell
+    /// (`monitor::min_detectable`) for [`NOT_ESTABLISHED_AFTER_S`]: its noise will raise false
+    /// alarms. Its state's `note` says so while it lasts, a WARN once per start.
+    fn watch_detectability(&mut self, i: usize) {
+        let (Some(state), Some(spec)) = (self.monitor.state(i), self.monitor.spec(i)) else {
+            return;
+        };
+        let now = self.now.monitor_s;
+        let short_mm = state.min_detectable_mm.filter(|m| *m > spec.threshold_mm);
+        let short_deg = state.min_detectable_deg.filter(|m| *m > spec.threshold_deg);
+        if !state.has_reference || (short_mm.is_none() && short_deg.is_none()) {
+            self.undetectable_since_s[i] = None;
+            if state.min_detectable_mm.is_some() && self.undetectable[i].take().is_some() {
+                self.publish_component_state(i);
+            }
+            return;
+        }
+        let since = *self.undetectable_since_s[i].get_or_insert(now);
+        if now - since < NOT_ESTABLISHED_AFTER_S || self.undetectable[i].is_some() {
+            return;
+        }
+        let mut short = Vec::new();
+        if let Some(m) = short_mm {
+            short.push(format!(
+                "threshold_mm = {} is below the smallest move its views can tell, {m:.3} mm                  (one view scatters {:.3} mm)",
+                spec.threshold_mm, state.noise_mm
+            ));
+        }
+        if let Some(m) = short_deg {
+            short.push(format!(
+                "threshold_deg = {} is below the smallest turn its views can tell, {m:.3} deg                  (one view scatters {:.3} deg)",
+                spec.threshold_deg, state.noise_deg
+            ));
+        }
+        let note = format!(
+            "{} with {} views in the filter: noise will raise false alarms; raise the              threshold to at least that, or steady its views (a bigger rig, a closer camera, more              light, a longer [monitor] window_s or min_views)",
+            short.join("; "),
+            state.views
+        );
+        if !self.undetectable_warned[i] {
+            self.log(LogLevel::Warn, format!("{}: {note}", spec.name));
+            self.undetectable_warned[i] = true;
+        }
+        self.undetectable[i] = Some(note);
+        self.publish_component_state(i);
+    }
+
+    /// What a component's state says beside its numbers: why it has no reference yet, or else
+    /// why its thresholds give false alarms.
+    pub(super) fn component_note(&self, i: usize) -> Option<String> {
+        self.not_established[i]
+            .clone()
+            .or_else(|| self.undetectable[i].clone())
     }
 
     /// The robot watch's state, when the robot is watched.

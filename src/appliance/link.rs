@@ -279,7 +279,7 @@ impl ApplianceCore {
             spec.threshold_deg,
             self.now.unix_s,
         );
-        payload.note = self.not_established[index].clone();
+        payload.note = self.component_note(index);
         let topic = self.topics.component_state(&spec.name);
         self.publish_json(topic, &payload, true);
     }

@@ -250,6 +250,12 @@ pub struct ApplianceCore {
     /// what its state says once that has lasted [`NOT_ESTABLISHED_AFTER_S`] (`events.rs`).
     unestablished_since_s: Vec<Option<f64>>,
     not_established: Vec<Option<String>>,
+    /// Per component: since when its thresholds have been below the smallest move its views
+    /// can tell, what its state says once that has lasted [`NOT_ESTABLISHED_AFTER_S`], and
+    /// whether the WARN was said (once per start) (`events.rs`).
+    undetectable_since_s: Vec<Option<f64>>,
+    undetectable: Vec<Option<String>>,
+    undetectable_warned: Vec<bool>,
     calibration: Option<CalibrationRecord>,
     calibration_history: Vec<CalibrationSummary>,
     /// The robot base's watch, while a calibration is in force and joints come in.
@@ -387,6 +393,9 @@ impl ApplianceCore {
             last_state_publish_s: vec![f64::NEG_INFINITY; n],
             unestablished_since_s: vec![None; n],
             not_established: vec![None; n],
+            undetectable_since_s: vec![None; n],
+            undetectable: vec![None; n],
+            undetectable_warned: vec![false; n],
             calibration: None,
             calibration_history: restored.calibration_history,
             robot: None,

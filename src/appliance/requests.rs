@@ -318,7 +318,7 @@ impl ApplianceCore {
                     spec.threshold_deg,
                     self.now.unix_s,
                 );
-                p.note = self.not_established[i].clone();
+                p.note = self.component_note(i);
                 components.insert(
                     spec.name.clone(),
                     serde_json::to_value(p).expect("serialises"),

@@ -253,6 +253,24 @@ pub struct ComponentState {
     pub has_reference: bool,
     /// When it was last seen, s on the monitor's clock.
     pub last_seen_s: Option<f64>,
+    /// Views in the filter now (0 when not seen within the window).
+    pub views: usize,
+    /// The smallest move this component's views can tell, mm and deg: [`MIN_DETECTABLE_SPREADS`]
+    /// times the filtered estimate's spread (one view's `noise / sqrt(views)`); a threshold
+    /// below it gives false alarms. `None` until the noise is measured and while not seen.
+    pub min_detectable_mm: Option<f64>,
+    pub min_detectable_deg: Option<f64>,
+}
+
+/// The smallest move a component can tell, in filtered spreads: the spreads are norms over the
+/// three axes, so 3 of them are about 5 standard deviations along one axis, where noise crosses
+/// a threshold about once in a few million windows.
+pub const MIN_DETECTABLE_SPREADS: f64 = 3.0;
+
+/// The smallest move views of `noise` (one view's spread, mm or deg) can tell with `views`
+/// views in the filter.
+pub fn min_detectable(noise: f64, views: f64) -> f64 {
+    MIN_DETECTABLE_SPREADS * noise / views.max(1.0).sqrt()
 }
 
 /// The layout's reference: where each component belongs in b, and camera_from_world.
@@ -487,6 +505,8 @@ impl Monitor {
     pub fn state(&self, index: usize) -> Option<ComponentState> {
         let c = self.components.get(index)?;
         let (offset_mm, distance_mm, angle_deg) = c.track.offset().unwrap_or(([0.0; 3], 0.0, 0.0));
+        let views = c.track.current.map_or(0, |s| s.count);
+        let detectable = (c.track.noise_known && views > 0).then_some(views as f64);
         Some(ComponentState {
             status: if c.missing {
                 Status::Missing
@@ -502,6 +522,9 @@ impl Monitor {
             noise_deg: c.track.noise_deg,
             has_reference: c.track.reference.is_some(),
             last_seen_s: c.track.last_seen_s,
+            views,
+            min_detectable_mm: detectable.map(|n| min_detectable(c.track.noise_mm, n)),
+            min_detectable_deg: detectable.map(|n| min_detectable(c.track.noise_deg, n)),
         })
     }
 

@@ -432,3 +432,76 @@ fn a_box_at_a_quarter_of_the_frame_rate_is_no_noisier_and_still_tells_a_move() {
         false_alarms.iter().filter(|e| e.kind == EventKind::Moved).count()
     );
 }
+
+#[test]
+fn a_threshold_at_the_smallest_detectable_move_tells_a_move_just_above_it_and_no_noise() {
+    // The noise of the million-step test; its smallest detectable move, measured as the box
+    // measures it (the component's state after a minute of static views).
+    let mut scene = Scene::new(0.8, 0.13);
+    let mut m = Monitor::new(MonitorOptions::default(), specs(), Some(&layout_of(&scene))).unwrap();
+    run(&mut m, &mut scene, 0.0, 60.0, |_, _| {});
+    let s = m.state(1).unwrap();
+    let (mm, deg) = (s.min_detectable_mm.unwrap(), s.min_detectable_deg.unwrap());
+    // A second's views at 10 fps (both ends of the span included).
+    assert!((10..=11).contains(&s.views), "{}", s.views);
+    assert!((mm - MIN_DETECTABLE_SPREADS * s.noise_mm / (s.views as f64).sqrt()).abs() < 1e-12);
+    // Every component's thresholds at its own figure (the world rig's rotation noise acts on
+    // each component's distance from it).
+    let figures: Vec<(f64, f64)> = (0..3)
+        .map(|i| {
+            let s = m.state(i).unwrap();
+            (s.min_detectable_mm.unwrap(), s.min_detectable_deg.unwrap())
+        })
+        .collect();
+    let at_the_figure = || {
+        let mut specs = specs();
+        for (s, (mm, deg)) in specs.iter_mut().zip(&figures) {
+            (s.threshold_mm, s.threshold_deg) = (*mm, *deg);
+        }
+        specs
+    };
+    // An hour of static frames (36 000, three components): no event.
+    let mut m = Monitor::new(
+        MonitorOptions::default(),
+        at_the_figure(),
+        Some(&layout_of(&scene)),
+    )
+    .unwrap();
+    let events = run(&mut m, &mut scene, 0.0, 3600.0, |_, _| {});
+    assert!(
+        events.is_empty(),
+        "{} mm, {} deg: {:?}",
+        mm,
+        deg,
+        kinds(&events)
+    );
+    // A move of 1.3 times the figure is told; one of half the figure is not.
+    for (factor, told) in [(1.3, true), (0.5, false)] {
+        let mut scene = Scene::new(0.8, 0.13);
+        let mut m = Monitor::new(
+            MonitorOptions::default(),
+            at_the_figure(),
+            Some(&layout_of(&scene)),
+        )
+        .unwrap();
+        let events = run(&mut m, &mut scene, 0.0, 60.0, |t, s| {
+            if (t - 10.0).abs() < 1e-9 {
+                s.world_from_component[1] = Pose::from_parts(
+                    Translation3::new(factor * mm, 0.0, 0.0),
+                    UnitQuaternion::identity(),
+                ) * s.world_from_component[1];
+            }
+        });
+        let expected = if told {
+            vec![(EventKind::Moved, Some(1))]
+        } else {
+            vec![]
+        };
+        assert_eq!(kinds(&events), expected, "a move of {factor} x {mm:.3} mm");
+    }
+    println!(
+        "smallest detectable moves (mm, deg): {figures:.3?}; the pallet's ({mm:.3} mm) from \
+         one view's {:.3} mm and {} views",
+        s.noise_mm, s.views
+    );
+}

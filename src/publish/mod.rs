@@ -100,11 +100,15 @@ pub struct ComponentStatePayload {
     pub angle_deg: f64,
     pub noise_mm: f64,
     pub noise_deg: f64,
+    /// The smallest move its views can tell (`crate::monitor::min_detectable`); null until its
+    /// noise is measured and while it is not seen.
+    pub min_detectable_mm: Option<f64>,
+    pub min_detectable_deg: Option<f64>,
     pub threshold_mm: f64,
     pub threshold_deg: f64,
     pub has_reference: bool,
-    /// Why the component has no reference yet, once it has been in view long enough to have
-    /// one (absent otherwise).
+    /// Why the component has no reference yet once it has been in view long enough to have
+    /// one, or why its threshold gives false alarms (absent otherwise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
     pub ts: String,
@@ -120,6 +124,8 @@ impl ComponentStatePayload {
             angle_deg: r(state.angle_deg),
             noise_mm: r(state.noise_mm),
             noise_deg: r(state.noise_deg),
+            min_detectable_mm: state.min_detectable_mm.map(r),
+            min_detectable_deg: state.min_detectable_deg.map(r),
             threshold_mm,
             threshold_deg,
             has_reference: state.has_reference,

@@ -526,3 +526,56 @@ fn a_component_never_steady_enough_for_its_thresholds_is_said_so() {
         .json();
     assert!(pallet.get("note").is_none(), "{pallet}");
 }
+
+/// Issue 20, 5: each component's state gives the smallest move its views can tell; a threshold
+/// below it for NOT_ESTABLISHED_AFTER_S (the views got noisier after the reference was taken:
+/// dimmer light, a slower box) is said so: a `note` in its state while it lasts, one WARN.
+#[test]
+fn a_threshold_below_the_smallest_move_the_views_can_tell_is_said_so_once() {
+    let mut o = options(false);
+    o.components[0].threshold_mm = 0.2;
+    let mut h = Harness::new(o);
+    h.connect();
+    // Established, and its state published again (every 10 s).
+    h.frames(120, |_, _| {});
+    let topic = "cellwatch/cell-a/component/fixture-a/state";
+    let state = h.last_on(topic).unwrap().json();
+    assert_eq!(state["has_reference"], true, "{state}");
+    let quiet = state["min_detectable_mm"].as_f64().unwrap();
+    assert!(quiet > 0.0 && quiet < 0.1, "{state}");
+    assert!(state["min_detectable_deg"].as_f64().is_some(), "{state}");
+    assert!(state.get("note").is_none(), "{state}");
+
+    h.cell.noise_scale = 10.0;
+    h.frames((NOT_ESTABLISHED_AFTER_S * FPS) as u64 - 20, |_, _| {});
+    let said = "fixture-a: threshold_mm = 0.2 is below the smallest move its views can tell";
+    assert!(!h.logs_contain(said), "too early");
+    h.frames(60, |_, _| {});
+    assert!(h.logs_contain(said));
+    let state = h.last_on(topic).unwrap().json();
+    let noisy = state["min_detectable_mm"].as_f64().unwrap();
+    assert!(noisy > 0.2, "{state}");
+    assert!(
+        state["note"].as_str().unwrap().contains("false alarms"),
+        "{state}"
+    );
+    let pallet = h
+        .last_on("cellwatch/cell-a/component/pallet/state")
+        .unwrap()
+        .json();
+    assert!(pallet.get("note").is_none(), "{pallet}");
+    // Said once per start, however long it lasts.
+    h.frames(400, |_, _| {});
+    let warns = h
+        .effects
+        .iter()
+        .filter(|e| matches!(e, Effect::Log(LogLevel::Warn, l) if l.contains(said)))
+        .count();
+    assert_eq!(warns, 1);
+    // Steady again: the note goes.
+    h.cell.noise_scale = 1.0;
+    h.frames(100, |_, _| {});
+    let state = h.last_on(topic).unwrap().json();
+    assert!(state.get("note").is_none(), "{state}");
+    println!("fixture-a min_detectable_mm: {quiet:.4} steady, {noisy:.4} with 10x the noise");
+}

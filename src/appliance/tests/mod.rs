@@ -34,6 +34,8 @@ pub(super) struct Cell {
     /// Components hidden from the camera (an arm in front).
     pub hidden: Vec<bool>,
     pub world_hidden: bool,
+    /// Scales the jitter (1: ±0.05 mm).
+    pub noise_scale: f64,
     k: u64,
     views: Vec<Option<Pose>>,
 }
@@ -48,6 +50,7 @@ impl Cell {
             world_from_component: vec![pose(300.0, 0.0, 0.0), pose(-250.0, 200.0, 20.0)],
             hidden: vec![false, false],
             world_hidden: false,
+            noise_scale: 1.0,
             k: 0,
             views: Vec::new(),
         }
@@ -55,7 +58,7 @@ impl Cell {
 
     fn view(&mut self) -> View<'_> {
         self.k += 1;
-        let j = 0.05 * (((self.k * 7919) % 21) as f64 / 10.0 - 1.0);
+        let j = self.noise_scale * 0.05 * (((self.k * 7919) % 21) as f64 / 10.0 - 1.0);
         let jitter = Pose::from_parts(
             Translation3::new(j, -j, 0.5 * j),
             UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, j * 1e-4)),
