@@ -3,9 +3,9 @@
 //! prints nothing (only `main` does).
 
 pub mod appliance;
-pub mod button_thread;
 pub mod calibrate;
 pub mod controls;
+pub mod controls_thread;
 pub mod measure;
 pub mod record;
 pub mod robot_cell;

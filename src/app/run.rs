@@ -20,8 +20,8 @@ use std::time::{Duration, Instant};
 use sha2::{Digest, Sha256};
 
 use crate::app::appliance::{unix_now_s, Appliance, ApplianceError};
-use crate::app::button_thread::ButtonThread;
 use crate::app::controls::Controls;
+use crate::app::controls_thread::ControlsThread;
 use crate::app::robot_cell::RobotCell;
 use crate::app::service::{Service, StopSignal};
 use crate::appliance::{ApplianceOptions, LogLevel, Now, StepReport, DEFAULT_OUTBOX_CAPACITY};
@@ -171,21 +171,14 @@ fn import_calibration_file(config: &RunConfig, app: &mut Appliance) -> Result<()
 /// opened is a warning and the box runs without that part: watching matters more than the
 /// button.
 fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
-    let now_ms = 0;
     let button = config
         .button
         .as_ref()
         .and_then(|b| match GpioButton::open(&b.line) {
-            Ok(gpio) => match ButtonThread::spawn(Box::new(gpio), b.debounce_ms) {
-                Ok(thread) => Some(thread),
-                Err(e) => {
-                    app.note(
-                        LogLevel::Warn,
-                        &format!("[button]: cannot start its thread: {e}; running without the button"),
-                    );
-                    None
-                }
-            },
+            Ok(gpio) => Some((
+                Box::new(gpio) as Box<dyn crate::hw::Button + Send>,
+                b.debounce_ms,
+            )),
             Err(e) => {
                 app.note(
                     LogLevel::Warn,
@@ -198,7 +191,7 @@ fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
         .led
         .as_ref()
         .and_then(|l| match GpioLed::open(&l.line) {
-            Ok(gpio) => Some(Box::new(gpio) as Box<dyn crate::hw::Led>),
+            Ok(gpio) => Some(Box::new(gpio) as Box<dyn crate::hw::Led + Send>),
             Err(e) => {
                 app.note(
                     LogLevel::Warn,
@@ -207,7 +200,20 @@ fn open_controls(config: &RunConfig, app: &mut Appliance) -> Controls {
                 None
             }
         });
-    Controls::threaded(button, led, now_ms)
+    if button.is_none() && led.is_none() {
+        return Controls::new(None, None, 0);
+    }
+    let has_led = led.is_some();
+    match ControlsThread::spawn(button, led) {
+        Ok(thread) => Controls::threaded(thread, has_led),
+        Err(e) => {
+            app.note(
+                LogLevel::Warn,
+                &format!("cannot start the button and LED thread: {e}; running without them"),
+            );
+            Controls::new(None, None, 0)
+        }
+    }
 }
 
 fn link_options(

@@ -14,8 +14,8 @@ use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-use cellwatch::app::button_thread::ButtonThread;
 use cellwatch::app::controls::Controls;
+use cellwatch::app::controls_thread::ControlsThread;
 use cellwatch::app::run::{run_with_controls, RunSummary};
 use cellwatch::app::service::StopSignal;
 use cellwatch::config::run::RunConfig;
@@ -216,8 +216,9 @@ impl InProcess {
                 .finish();
             tracing::subscriber::with_default(subscriber, || {
                 // As the box reads it: on its own thread, timed however slow the frames.
-                let button = ButtonThread::spawn(Box::new(button), 10).expect("button thread");
-                let controls = Controls::threaded(Some(button), None, 0);
+                let thread = ControlsThread::spawn(Some((Box::new(button), 10)), None)
+                    .expect("controls thread");
+                let controls = Controls::threaded(thread, false);
                 run_with_controls(&config, false, &stop2, Some(controls)).map_err(|e| e.to_string())
             })
         });

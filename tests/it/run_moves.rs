@@ -283,7 +283,10 @@ fn a_thousand_static_frames_with_noise_and_light_changes_are_no_event() {
         let state: serde_json::Value = serde_json::from_str(payload).unwrap();
         let mm = state["min_detectable_mm"].as_f64().unwrap_or(f64::NAN);
         let deg = state["min_detectable_deg"].as_f64().unwrap_or(f64::NAN);
-        assert!(mm > 0.0 && mm < 1.5 && deg > 0.0 && deg < 0.5, "{topic}: {state}");
+        assert!(
+            mm > 0.0 && mm < 1.5 && deg > 0.0 && deg < 0.5,
+            "{topic}: {state}"
+        );
         assert!(state.get("note").is_none(), "{topic}: {state}");
     }
     assert!(!o.log.contains("smallest move"), "{}", o.log);
