@@ -158,7 +158,7 @@ impl ApplianceCore {
     }
 
     /// A component whose thresholds have been below the smallest move its views can tell
-    /// (`monitor::min_detectable`) for [`NOT_ESTABLISHED_AFTER_S`]: its noise will raise false
+    /// (`ComponentState::min_detectable_mm`) for [`NOT_ESTABLISHED_AFTER_S`]: its noise will raise false
     /// alarms. Its state's `note` says so while it lasts, a WARN once per start.
     fn watch_detectability(&mut self, i: usize) {
         let (Some(state), Some(spec)) = (self.monitor.state(i), self.monitor.spec(i)) else {
@@ -181,18 +181,22 @@ impl ApplianceCore {
         let mut short = Vec::new();
         if let Some(m) = short_mm {
             short.push(format!(
-                "threshold_mm = {} is below the smallest move its views can tell, {m:.3} mm                  (one view scatters {:.3} mm)",
+                "threshold_mm = {} is below the smallest move its views can tell, {m:.3} mm \
+                 (one view scatters {:.3} mm)",
                 spec.threshold_mm, state.noise_mm
             ));
         }
         if let Some(m) = short_deg {
             short.push(format!(
-                "threshold_deg = {} is below the smallest turn its views can tell, {m:.3} deg                  (one view scatters {:.3} deg)",
+                "threshold_deg = {} is below the smallest turn its views can tell, {m:.3} deg \
+                 (one view scatters {:.3} deg)",
                 spec.threshold_deg, state.noise_deg
             ));
         }
         let note = format!(
-            "{} with {} views in the filter: noise will raise false alarms; raise the              threshold to at least that, or steady its views (a bigger rig, a closer camera, more              light, a longer [monitor] window_s or min_views)",
+            "{} with {} views in the filter: noise will raise false alarms; raise the threshold \
+             to at least that, or steady its views (a bigger rig, a closer camera, steadier light, \
+             a longer [monitor] window_s or min_views)",
             short.join("; "),
             state.views
         );

@@ -255,23 +255,27 @@ pub struct ComponentState {
     pub last_seen_s: Option<f64>,
     /// Views in the filter now (0 when not seen within the window).
     pub views: usize,
-    /// The smallest move this component's views can tell, mm and deg: [`MIN_DETECTABLE_SPREADS`]
-    /// times the filtered estimate's spread (one view's `noise / sqrt(views)`); a threshold
-    /// below it gives false alarms. `None` until the noise is measured and while not seen.
+    /// The smallest move this component's views can tell, mm and deg: [`MIN_DETECTABLE_RMS`]
+    /// times the rms of its filtered offset while it was not alarmed (over about
+    /// [`OFFSET_AVERAGING_S`]); a threshold below it gives false alarms. `None` until
+    /// [`OFFSET_KNOWN_AFTER_S`] of offsets were observed.
     pub min_detectable_mm: Option<f64>,
     pub min_detectable_deg: Option<f64>,
 }
 
-/// The smallest move a component can tell, in filtered spreads: the spreads are norms over the
-/// three axes, so 3 of them are about 5 standard deviations along one axis, where noise crosses
-/// a threshold about once in a few million windows.
-pub const MIN_DETECTABLE_SPREADS: f64 = 3.0;
+/// The smallest move a component can tell, in rms of its filtered offset from the reference
+/// while it stands still: for noise alike on three axes, 3 rms are about 5 standard deviations
+/// along one axis. Measured, not modelled: consecutive views' errors are not independent (a
+/// tracked marker's corners are refined from the last frame's) and the reference is itself a
+/// filtered estimate, so one view's spread over sqrt(views) promises more than the box holds.
+pub const MIN_DETECTABLE_RMS: f64 = 3.0;
 
-/// The smallest move views of `noise` (one view's spread, mm or deg) can tell with `views`
-/// views in the filter.
-pub fn min_detectable(noise: f64, views: f64) -> f64 {
-    MIN_DETECTABLE_SPREADS * noise / views.max(1.0).sqrt()
-}
+/// The offset's mean square is averaged over this long, s on the monitor's clock (a plain mean
+/// until then).
+pub const OFFSET_AVERAGING_S: f64 = 30.0;
+
+/// It is reported once this much of it was observed, s.
+pub const OFFSET_KNOWN_AFTER_S: f64 = 10.0;
 
 /// The layout's reference: where each component belongs in b, and camera_from_world.
 #[derive(Debug, Clone, PartialEq)]
@@ -378,6 +382,48 @@ struct Component {
     track: Track,
     alarm: Alarm,
     missing: bool,
+    offset_spread: OffsetSpread,
+}
+
+/// The running mean square of a component's filtered offset (distance mm, angle deg) while it
+/// is not alarmed: what its noise does to the number compared with the thresholds.
+#[derive(Debug, Clone, Default)]
+struct OffsetSpread {
+    mean_square_mm2: f64,
+    mean_square_deg2: f64,
+    observed_s: f64,
+    last_s: Option<f64>,
+}
+
+impl OffsetSpread {
+    fn add(&mut self, now_s: f64, distance_mm: f64, angle_deg: f64, window_s: f64) {
+        let dt = self
+            .last_s
+            .map_or(0.0, |t| (now_s - t).clamp(0.0, window_s));
+        self.last_s = Some(now_s);
+        if dt <= 0.0 {
+            return;
+        }
+        self.observed_s += dt;
+        let w = (dt / self.observed_s.min(OFFSET_AVERAGING_S)).min(1.0);
+        self.mean_square_mm2 += w * (distance_mm * distance_mm - self.mean_square_mm2);
+        self.mean_square_deg2 += w * (angle_deg * angle_deg - self.mean_square_deg2);
+    }
+
+    /// A gap (alarmed, unseen): the next offset starts a new interval.
+    fn pause(&mut self) {
+        self.last_s = None;
+    }
+
+    /// The smallest detectable move and turn, once known.
+    fn min_detectable(&self) -> Option<(f64, f64)> {
+        (self.observed_s >= OFFSET_KNOWN_AFTER_S).then(|| {
+            (
+                MIN_DETECTABLE_RMS * self.mean_square_mm2.sqrt(),
+                MIN_DETECTABLE_RMS * self.mean_square_deg2.sqrt(),
+            )
+        })
+    }
 }
 
 /// The drift machine (see the module docs).
@@ -439,6 +485,7 @@ impl Monitor {
                 track: Track::default(),
                 alarm: Alarm::Ok,
                 missing: false,
+                offset_spread: OffsetSpread::default(),
             })
             .collect();
         if let Some(layout) = layout {
@@ -506,7 +553,7 @@ impl Monitor {
         let c = self.components.get(index)?;
         let (offset_mm, distance_mm, angle_deg) = c.track.offset().unwrap_or(([0.0; 3], 0.0, 0.0));
         let views = c.track.current.map_or(0, |s| s.count);
-        let detectable = (c.track.noise_known && views > 0).then_some(views as f64);
+        let detectable = c.offset_spread.min_detectable();
         Some(ComponentState {
             status: if c.missing {
                 Status::Missing
@@ -523,8 +570,8 @@ impl Monitor {
             has_reference: c.track.reference.is_some(),
             last_seen_s: c.track.last_seen_s,
             views,
-            min_detectable_mm: detectable.map(|n| min_detectable(c.track.noise_mm, n)),
-            min_detectable_deg: detectable.map(|n| min_detectable(c.track.noise_deg, n)),
+            min_detectable_mm: detectable.map(|(mm, _)| mm),
+            min_detectable_deg: detectable.map(|(_, deg)| deg),
         })
     }
 
@@ -723,6 +770,7 @@ impl Monitor {
             }
             if !seen {
                 c.track.pending_since_s = None;
+                c.offset_spread.pause();
                 let unseen_since = c.track.last_seen_s.unwrap_or(started);
                 if !c.missing && now - unseen_since >= o.missing_after_s {
                     c.missing = true;
@@ -758,6 +806,10 @@ impl Monitor {
                 continue;
             }
             let (_, d, a) = c.track.offset().expect("reference and view");
+            match c.alarm {
+                Alarm::Ok => c.offset_spread.add(now, d, a, o.window_s),
+                Alarm::Moved => c.offset_spread.pause(),
+            }
             let changing = match c.alarm {
                 Alarm::Ok => d > mm || a > deg,
                 Alarm::Moved => d < o.hysteresis * mm && a < o.hysteresis * deg,

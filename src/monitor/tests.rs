@@ -435,6 +435,17 @@ fn a_box_at_a_quarter_of_the_frame_rate_is_no_noisier_and_still_tells_a_move() {
 
 #[test]
 fn a_threshold_at_the_smallest_detectable_move_tells_a_move_just_above_it_and_no_noise() {
+    // Unknown for the first seconds.
+    let mut scene = Scene::new(0.8, 0.13);
+    let mut m = Monitor::new(MonitorOptions::default(), specs(), Some(&layout_of(&scene))).unwrap();
+    run(
+        &mut m,
+        &mut scene,
+        0.0,
+        OFFSET_KNOWN_AFTER_S - 1.0,
+        |_, _| {},
+    );
+    assert_eq!(m.state(1).unwrap().min_detectable_mm, None);
     // The noise of the million-step test; its smallest detectable move, measured as the box
     // measures it (the component's state after a minute of static views).
     let mut scene = Scene::new(0.8, 0.13);
@@ -442,9 +453,14 @@ fn a_threshold_at_the_smallest_detectable_move_tells_a_move_just_above_it_and_no
     run(&mut m, &mut scene, 0.0, 60.0, |_, _| {});
     let s = m.state(1).unwrap();
     let (mm, deg) = (s.min_detectable_mm.unwrap(), s.min_detectable_deg.unwrap());
-    // A second's views at 10 fps (both ends of the span included).
+    // A second's views at 10 fps (both ends of the span included); with the reference at the
+    // truth, the offset's rms is about the filtered spread, one view's over sqrt(views).
     assert!((10..=11).contains(&s.views), "{}", s.views);
-    assert!((mm - MIN_DETECTABLE_SPREADS * s.noise_mm / (s.views as f64).sqrt()).abs() < 1e-12);
+    let modelled = MIN_DETECTABLE_RMS * s.noise_mm / (s.views as f64).sqrt();
+    assert!(
+        mm > 0.5 * modelled && mm < 2.0 * modelled,
+        "{mm} against {modelled}"
+    );
     // Every component's thresholds at its own figure (the world rig's rotation noise acts on
     // each component's distance from it).
     let figures: Vec<(f64, f64)> = (0..3)

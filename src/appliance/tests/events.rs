@@ -536,22 +536,29 @@ fn a_threshold_below_the_smallest_move_the_views_can_tell_is_said_so_once() {
     o.components[0].threshold_mm = 0.2;
     let mut h = Harness::new(o);
     h.connect();
-    // Established, and its state published again (every 10 s).
-    h.frames(120, |_, _| {});
+    // Established, its offsets observed for 10 s, and its state published again (every 10 s).
+    h.frames(250, |_, _| {});
     let topic = "cellwatch/cell-a/component/fixture-a/state";
     let state = h.last_on(topic).unwrap().json();
     assert_eq!(state["has_reference"], true, "{state}");
     let quiet = state["min_detectable_mm"].as_f64().unwrap();
-    assert!(quiet > 0.0 && quiet < 0.1, "{state}");
+    assert!(quiet > 0.0 && quiet < 0.15, "{state}");
     assert!(state["min_detectable_deg"].as_f64().is_some(), "{state}");
     assert!(state.get("note").is_none(), "{state}");
 
-    h.cell.noise_scale = 10.0;
+    // Its views wander by 0.3 mm (the light flickering, say): the offset's rms grows within
+    // seconds; 30 s later it is said.
+    h.cell.wander_mm = 0.3;
     h.frames((NOT_ESTABLISHED_AFTER_S * FPS) as u64 - 20, |_, _| {});
     let said = "fixture-a: threshold_mm = 0.2 is below the smallest move its views can tell";
     assert!(!h.logs_contain(said), "too early");
-    h.frames(60, |_, _| {});
-    assert!(h.logs_contain(said));
+    h.frames(300, |_, _| {});
+    assert!(
+        h.logs_contain(said),
+        "{}\n{:?}",
+        h.last_on(topic).unwrap().json(),
+        h.event_types()
+    );
     let state = h.last_on(topic).unwrap().json();
     let noisy = state["min_detectable_mm"].as_f64().unwrap();
     assert!(noisy > 0.2, "{state}");
@@ -572,10 +579,11 @@ fn a_threshold_below_the_smallest_move_the_views_can_tell_is_said_so_once() {
         .filter(|e| matches!(e, Effect::Log(LogLevel::Warn, l) if l.contains(said)))
         .count();
     assert_eq!(warns, 1);
-    // Steady again: the note goes.
-    h.cell.noise_scale = 1.0;
-    h.frames(100, |_, _| {});
+    // Steady again: the note goes once the offsets' average has forgotten the noise (its
+    // 30 s average decays by e every 30 s).
+    h.cell.wander_mm = 0.0;
+    h.frames(2000, |_, _| {});
     let state = h.last_on(topic).unwrap().json();
     assert!(state.get("note").is_none(), "{state}");
-    println!("fixture-a min_detectable_mm: {quiet:.4} steady, {noisy:.4} with 10x the noise");
+    println!("fixture-a min_detectable_mm: {quiet:.4} steady, {noisy:.4} wandering by 0.3 mm");
 }

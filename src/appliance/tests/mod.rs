@@ -34,8 +34,9 @@ pub(super) struct Cell {
     /// Components hidden from the camera (an arm in front).
     pub hidden: Vec<bool>,
     pub world_hidden: bool,
-    /// Scales the jitter (1: ±0.05 mm).
-    pub noise_scale: f64,
+    /// A slow wander of every view along x, mm amplitude (a 3 s period: the 1 s filter does
+    /// not average it out, as it does the jitter's 21-frame cycle).
+    pub wander_mm: f64,
     k: u64,
     views: Vec<Option<Pose>>,
 }
@@ -50,7 +51,7 @@ impl Cell {
             world_from_component: vec![pose(300.0, 0.0, 0.0), pose(-250.0, 200.0, 20.0)],
             hidden: vec![false, false],
             world_hidden: false,
-            noise_scale: 1.0,
+            wander_mm: 0.0,
             k: 0,
             views: Vec::new(),
         }
@@ -58,7 +59,12 @@ impl Cell {
 
     fn view(&mut self) -> View<'_> {
         self.k += 1;
-        let j = self.noise_scale * 0.05 * (((self.k * 7919) % 21) as f64 / 10.0 - 1.0);
+        let j = 0.05 * (((self.k * 7919) % 21) as f64 / 10.0 - 1.0);
+        let wander = pose(
+            self.wander_mm * (self.k as f64 * std::f64::consts::TAU / 30.0).sin(),
+            0.0,
+            0.0,
+        );
         let jitter = Pose::from_parts(
             Translation3::new(j, -j, 0.5 * j),
             UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, j * 1e-4)),
@@ -67,7 +73,7 @@ impl Cell {
             .world_from_component
             .iter()
             .zip(&self.hidden)
-            .map(|(w, hidden)| (!hidden).then(|| self.camera_from_world * w * jitter))
+            .map(|(w, hidden)| (!hidden).then(|| self.camera_from_world * wander * w * jitter))
             .collect();
         View {
             camera_from_world: (!self.world_hidden).then(|| jitter * self.camera_from_world),
