@@ -502,7 +502,16 @@ pub fn robot_toml(robot: &RobotModel) -> String {
             )
         })
         .collect();
-    format!("name = \"{}\"\nmdh = [{}]\n", robot.name, rows.join(", "))
+    format!(
+        "name = {}\nmdh = [{}]\n",
+        toml_str(&robot.name),
+        rows.join(", ")
+    )
+}
+
+/// `s` as a TOML string, a quote or a backslash in it escaped.
+fn toml_str(s: &str) -> String {
+    toml::Value::String(s.to_string()).to_string()
 }
 
 /// Creates a session directory: session.toml, the camera files, an empty poses.csv, images/.
@@ -524,15 +533,18 @@ pub fn create(dir: &Path, header: &SessionHeader) -> Result<(), SessionError> {
         super::camera_file::write(&dir.join(&file), camera)?;
         if several {
             toml.push_str(&format!(
-                "\n[[camera]]\nname = \"{name}\"\nintrinsics = \"{file}\"\n"
+                "\n[[camera]]\nname = {}\nintrinsics = {}\n",
+                toml_str(name),
+                toml_str(&file)
             ));
         } else {
             toml.push_str(&format!("\n[camera]\nintrinsics = \"{file}\"\n"));
         }
     }
     toml.push_str(&format!(
-        "\n[world]\nboard = \"{}\"\n\n[tool]\nboard = \"{}\"\n\n",
-        header.world_rig, header.tool_rig
+        "\n[world]\nboard = {}\n\n[tool]\nboard = {}\n\n",
+        toml_str(header.world_rig),
+        toml_str(header.tool_rig)
     ));
     toml.push_str(&rigs_to_toml(header.rigs));
     write_atomically(&dir.join(SESSION_FILE), toml.as_bytes())?;

@@ -149,6 +149,13 @@ impl Rig {
         if self.name.trim().is_empty() {
             return Err(err("the rig has an empty name".into()));
         }
+        // A name is one line of text: it is shown in logs, reports and SVG labels.
+        if let Some(c) = self.name.chars().find(|c| c.is_control()) {
+            return Err(err(format!(
+                "the rig's name has a control character (U+{:04X}); a name is one line of text",
+                c as u32
+            )));
+        }
         if self.markers.is_empty() {
             return Err(err("the rig has no markers".into()));
         }
@@ -443,9 +450,11 @@ pub fn validate_rig_set(rigs: &[Rig]) -> Result<(), VisionError> {
 pub fn rigs_to_toml(rigs: &[Rig]) -> String {
     let mut s = String::new();
     for rig in rigs {
+        // The name as a TOML string: a quote or a backslash in it is escaped.
         s.push_str(&format!(
-            "[[board]]\nname = \"{}\"\ndictionary = \"{}\"\n",
-            rig.name, rig.dictionary.name
+            "[[board]]\nname = {}\ndictionary = \"{}\"\n",
+            toml::Value::String(rig.name.clone()),
+            rig.dictionary.name
         ));
         for m in &rig.markers {
             let c: Vec<String> = m

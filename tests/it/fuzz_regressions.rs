@@ -119,3 +119,26 @@ fn fuzz_rows_alike_to_the_native_precision_are_one_measurement_written_twice() {
         .unwrap_or_else(|e| panic!("{e}\n{written}"));
     assert_eq!(again.measurements.len(), 3);
 }
+
+/// Found by the rigs target: a name with an escaped control character (`\b`, `\n`) parsed, and
+/// rigs_to_toml wrote it back raw, which no TOML reader takes. Such a name is refused, naming
+/// the character; a quote or a backslash in a name is written back escaped.
+#[test]
+fn fuzz_rig_names_with_control_characters_are_refused_and_quotes_written_back_escaped() {
+    let rig = |name: &str| {
+        format!(
+            "[[board]]\nname = {name}\ndictionary = \"DICT_6X6_250\"\n[[board.marker]]\nid = 0\n\
+             corners_mm = [[0.0, 50.0, 0.0], [50.0, 50.0, 0.0], [50.0, 0.0, 0.0], [0.0, 0.0, 0.0]]\n"
+        )
+    };
+    for (name, code) in [(r#""a\bb""#, "U+0008"), (r#""a\nb""#, "U+000A")] {
+        let e = rigs_from_toml_str(&rig(name), Path::new("rigs.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("control character") && e.contains(code), "{e}");
+    }
+    let rigs = rigs_from_toml_str(&rig(r#""tool \"A\" \\ 2""#), Path::new("rigs.toml")).unwrap();
+    assert_eq!(rigs[0].name, r#"tool "A" \ 2"#);
+    let again = rigs_from_toml_str(&rigs_to_toml(&rigs), Path::new("rewritten.toml")).unwrap();
+    assert_eq!(again[0].name, rigs[0].name);
+}
