@@ -194,11 +194,10 @@ impl ApplianceCore {
             ));
         }
         let note = format!(
-            "{} with {} views in the filter: noise will raise false alarms; raise the threshold \
-             to at least that, or steady its views (a bigger rig, a closer camera, steadier light, \
-             a longer [monitor] window_s or min_views)",
-            short.join("; "),
-            state.views
+            "{}: noise will raise false alarms; raise the threshold to at least that, or steady \
+             its views (a bigger rig, a closer camera, steadier light, a longer [monitor] \
+             window_s or min_views)",
+            short.join("; ")
         );
         if !self.undetectable_warned[i] {
             self.log(LogLevel::Warn, format!("{}: {note}", spec.name));

@@ -520,10 +520,7 @@ fn a_component_never_steady_enough_for_its_thresholds_is_said_so() {
             .contains("not steady enough"),
         "{state}"
     );
-    let pallet = h
-        .last_on("cellwatch/cell-a/component/pallet/state")
-        .unwrap()
-        .json();
+    let pallet = h.component_state("pallet");
     assert!(pallet.get("note").is_none(), "{pallet}");
 }
 
@@ -566,10 +563,7 @@ fn a_threshold_below_the_smallest_move_the_views_can_tell_is_said_so_once() {
         state["note"].as_str().unwrap().contains("false alarms"),
         "{state}"
     );
-    let pallet = h
-        .last_on("cellwatch/cell-a/component/pallet/state")
-        .unwrap()
-        .json();
+    let pallet = h.component_state("pallet");
     assert!(pallet.get("note").is_none(), "{pallet}");
     // Said once per start, however long it lasts.
     h.frames(400, |_, _| {});

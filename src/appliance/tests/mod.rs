@@ -385,6 +385,13 @@ impl Harness {
         self.published.iter().rev().find(|p| p.topic == topic)
     }
 
+    /// The last state published for component `name`.
+    pub fn component_state(&self, name: &str) -> Value {
+        self.last_on(&format!("cellwatch/cell-a/component/{name}/state"))
+            .unwrap_or_else(|| panic!("no state of {name} published"))
+            .json()
+    }
+
     /// The index in `effects` of the first effect `pick` matches.
     pub fn effect_index(&self, pick: impl Fn(&Effect) -> bool) -> Option<usize> {
         self.effects.iter().position(pick)
