@@ -48,7 +48,43 @@ fn load() -> Vec<solve::Observation> {
     observations
 }
 
+/// The published expA-cam1 log three times over (7500 rows), stops renumbered: what
+/// `identify` reads in the README's timing.
+fn log_7500_bytes() -> Option<Vec<u8>> {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/datasets/vsb-ur3/expA-cam1.csv");
+    let text = std::fs::read_to_string(path).ok()?;
+    let mut lines = text.lines();
+    let mut out = format!("{}\n", lines.next()?);
+    let rows: Vec<&str> = lines.filter(|l| !l.trim().is_empty()).collect();
+    for k in 0..3 {
+        for row in &rows {
+            let (pose, rest) = row.split_once(',')?;
+            let pose: f64 = pose.parse().ok()?;
+            out.push_str(&format!("{:.1},{rest}\n", pose + 1000.0 * k as f64));
+        }
+    }
+    Some(out.into_bytes())
+}
+
 fn bench(c: &mut Criterion) {
+    if let Some(bytes) = log_7500_bytes() {
+        let robot = RobotModel::preset("ur3").unwrap();
+        let mut group = c.benchmark_group("identify_phases_7500");
+        group.sample_size(30);
+        group.bench_function("parse", |b| {
+            b.iter(|| MeasurementLog::parse(&bytes, "log7500.csv").unwrap())
+        });
+        let log = MeasurementLog::parse(&bytes, "log7500.csv").unwrap();
+        group.bench_function("observations", |b| {
+            b.iter(|| solve::observations(&robot, &log.measurements))
+        });
+        let observations = solve::observations(&robot, &log.measurements);
+        group.bench_function("rigid", |b| {
+            b.iter(|| solve::rigid::solve(&observations, &RigidOptions::default()).unwrap())
+        });
+        group.finish();
+    }
     let observations = load();
     let mut group = c.benchmark_group("identify_7500");
     group.sample_size(20);

@@ -95,9 +95,14 @@ pub fn log_so3(rotation: &Matrix3<f64>) -> Vector3<f64> {
 pub fn left_jacobian_inverse_so3(phi: &Vector3<f64>) -> Matrix3<f64> {
     let theta = phi.norm();
     let k = skew(phi);
-    if theta < 1e-6 {
-        // Series expansion; the closed form below loses precision near 0.
-        return Matrix3::identity() - 0.5 * k + (1.0 / 12.0) * k * k;
+    if theta < 0.05 {
+        // Series of the coefficient below, 1/12 + theta^2/720 + theta^4/30240 + theta^6/1209600
+        // ...: the closed form loses precision near 0, and this needs no trigonometry (the
+        // rigid model calls it for every measurement's residual rotation, a few mrad). The
+        // first term left out is below 2e-13 of the coefficient here.
+        let t2 = theta * theta;
+        let coeff = 1.0 / 12.0 + t2 * (1.0 / 720.0 + t2 / 30240.0);
+        return Matrix3::identity() - 0.5 * k + coeff * k * k;
     }
     let coeff = 1.0 / (theta * theta) - (1.0 + theta.cos()) / (2.0 * theta * theta.sin());
     Matrix3::identity() - 0.5 * k + coeff * k * k
@@ -165,14 +170,20 @@ pub fn align_points(in_a: &[Vector3<f64>], in_b: &[Vector3<f64>]) -> Option<Pose
     for (a, b) in in_a.iter().zip(in_b) {
         cov += (a - mean_a) * (b - mean_b).transpose();
     }
-    let sv = cov.singular_values();
-    // Rank below 2 (all points on one line, or one point): the rotation about that line is free.
+    let rotation = rigid_rotation_of(&cov)?;
+    let translation = mean_a - rotation * mean_b;
+    Some(pose_from_parts(&rotation, &translation))
+}
+
+/// The rotation of a point alignment from its cross-covariance sum (a - mean a)(b - mean b)^T:
+/// `None` when its rank is below 2 (all points on one line, or one point), where the rotation
+/// about that line is free.
+pub fn rigid_rotation_of(cross_covariance: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let sv = cross_covariance.singular_values();
     if sv[1] <= 1e-9 * sv[0].max(1e-300) {
         return None;
     }
-    let rotation = nearest_rotation(&cov);
-    let translation = mean_a - rotation * mean_b;
-    Some(pose_from_parts(&rotation, &translation))
+    Some(nearest_rotation(cross_covariance))
 }
 
 #[cfg(test)]
@@ -189,6 +200,18 @@ mod tests {
         ] {
             let back = log_so3(&exp_so3(&v));
             assert!((back - v).norm() < 1e-9, "{v} -> {back}");
+        }
+    }
+
+    #[test]
+    fn left_jacobian_inverse_series_meets_the_closed_form() {
+        for theta in [0.0499999, 0.05, 0.0500001] {
+            let phi = Vector3::new(2.0, -1.0, 0.5).normalize() * theta;
+            let k = skew(&phi);
+            let closed = 1.0 / (theta * theta) - (1.0 + theta.cos()) / (2.0 * theta * theta.sin());
+            let closed = Matrix3::identity() - 0.5 * k + closed * k * k;
+            let d = (left_jacobian_inverse_so3(&phi) - closed).amax();
+            assert!(d < 1e-13, "theta {theta}: {d}");
         }
     }
 

@@ -38,6 +38,26 @@ pub trait Problem {
     ) -> Result<(), Self::Error>;
     /// `state` moved by `step`.
     fn retract(&self, state: &Self::State, step: &DVector<f64>) -> Self::State;
+
+    /// The loss-weighted normal equations at `state` summed by the model itself, for a model
+    /// that can do so without the stacked Jacobian (on the rigid model's 7500 measurements
+    /// writing and reading that 45000 x 12 matrix was most of an iteration). They must equal
+    /// what the loop forms from `evaluate` and the loss. `None`, the default: it forms them.
+    fn normal_equations(
+        &self,
+        _state: &Self::State,
+    ) -> Option<Result<NormalEquations, Self::Error>> {
+        None
+    }
+}
+
+/// J^T W J and J^T W r of a problem's residuals at a state, W the loss's IRLS weights, with
+/// the robust cost there.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NormalEquations {
+    pub jtj: DMatrix<f64>,
+    pub gradient: DVector<f64>,
+    pub cost: f64,
 }
 
 /// The iteration's limits and its damping schedule, with their defaults.
@@ -173,13 +193,64 @@ pub fn linearise<P: Problem>(
     ))
 }
 
-/// The robust cost at `state`, infinite where the residuals cannot be evaluated; `scratch`
-/// holds the residuals.
-fn cost<P: Problem>(problem: &P, state: &P::State, scratch: &mut DVector<f64>) -> f64 {
-    match problem.evaluate(state, scratch, None) {
-        Ok(()) => apply_loss(problem.loss(), problem.block_rows(), scratch, None),
-        Err(_) => f64::INFINITY,
+/// The stacked residual and Jacobian, for a problem that does not sum its own normal
+/// equations; allocated on first use only.
+struct Dense {
+    jacobian: DMatrix<f64>,
+    residual: DVector<f64>,
+    scratch: DVector<f64>,
+}
+
+impl Dense {
+    fn of<P: Problem>(problem: &P) -> Self {
+        let (n, m) = (problem.parameter_count(), problem.residual_count());
+        Dense {
+            jacobian: DMatrix::zeros(m, n),
+            residual: DVector::zeros(m),
+            scratch: DVector::zeros(m),
+        }
     }
+}
+
+/// The normal equations at `state`: the model's own, or formed from its Jacobian.
+fn linearised<P: Problem>(
+    problem: &P,
+    state: &P::State,
+    dense: &mut Option<Dense>,
+) -> Result<NormalEquations, P::Error> {
+    if let Some(own) = problem.normal_equations(state) {
+        return own;
+    }
+    let d = dense.get_or_insert_with(|| Dense::of(problem));
+    let cost = linearise(problem, state, &mut d.jacobian, &mut d.residual)?;
+    let (jtj, gradient) = normal_equations(&d.jacobian, &d.residual);
+    Ok(NormalEquations {
+        jtj,
+        gradient,
+        cost,
+    })
+}
+
+/// A candidate's robust cost, infinite where the residuals cannot be evaluated; with its
+/// normal equations when the model sums them (they cost it little more than the cost, and an
+/// accepted candidate needs them next).
+fn candidate_cost<P: Problem>(
+    problem: &P,
+    state: &P::State,
+    dense: &mut Option<Dense>,
+) -> (f64, Option<NormalEquations>) {
+    if let Some(own) = problem.normal_equations(state) {
+        return match own {
+            Ok(eq) => (eq.cost, Some(eq)),
+            Err(_) => (f64::INFINITY, None),
+        };
+    }
+    let d = dense.get_or_insert_with(|| Dense::of(problem));
+    let cost = match problem.evaluate(state, &mut d.scratch, None) {
+        Ok(()) => apply_loss(problem.loss(), problem.block_rows(), &mut d.scratch, None),
+        Err(_) => f64::INFINITY,
+    };
+    (cost, None)
 }
 
 /// Levenberg-Marquardt from `start`. Fails only when the residuals cannot be evaluated at the
@@ -189,12 +260,10 @@ pub fn minimise<P: Problem>(
     start: P::State,
     options: &LmOptions,
 ) -> Result<Outcome<P::State>, P::Error> {
-    let (n, m) = (problem.parameter_count(), problem.residual_count());
-    let mut jac = DMatrix::zeros(m, n);
-    let mut res = DVector::zeros(m);
-    let mut scratch = DVector::zeros(m);
+    let n = problem.parameter_count();
+    let mut dense = None;
     let mut state = start;
-    let mut cost = linearise(problem, &state, &mut jac, &mut res)?;
+    let mut current = linearised(problem, &state, &mut dense)?;
     let mut damping = options.initial_damping;
     let mut iterations = 0;
     let end = |state, termination, iterations, cost| {
@@ -206,6 +275,7 @@ pub fn minimise<P: Problem>(
         })
     };
     loop {
+        let cost = current.cost;
         if iterations >= options.max_iterations {
             let limit = options.max_iterations;
             return end(
@@ -215,23 +285,23 @@ pub fn minimise<P: Problem>(
                 cost,
             );
         }
-        let (jtj, gradient) = normal_equations(&jac, &res);
-        let (step, candidate, candidate_cost) = loop {
+        let (jtj, gradient) = (&current.jtj, &current.gradient);
+        let (step, candidate, candidate_cost, candidate_equations) = loop {
             let mut a = jtj.clone();
             for k in 0..n {
                 a[(k, k)] += damping * jtj[(k, k)].max(options.diagonal_floor);
             }
             if let Some(chol) = a.cholesky() {
-                let step = -chol.solve(&gradient);
+                let step = -chol.solve(gradient);
                 let candidate = problem.retract(&state, &step);
-                let candidate_cost = self::cost(problem, &candidate, &mut scratch);
+                let (candidate_cost, equations) = candidate_cost(problem, &candidate, &mut dense);
                 if candidate_cost.is_finite() && candidate_cost <= cost {
                     damping = (damping / options.damping_decrease).max(options.min_damping);
-                    break (step, candidate, candidate_cost);
+                    break (step, candidate, candidate_cost, equations);
                 }
                 // At the minimum, rounding can make every step look uphill. When even the
                 // linear model promises no meaningful decrease, that is convergence.
-                let predicted = -(gradient.dot(&step) + 0.5 * step.dot(&(&jtj * &step)));
+                let predicted = -(gradient.dot(&step) + 0.5 * step.dot(&(jtj * &step)));
                 let relative_predicted = predicted / cost.max(f64::MIN_POSITIVE);
                 if relative_predicted < options.cost_threshold {
                     let termination = Termination::CostConverged {
@@ -253,21 +323,24 @@ pub fn minimise<P: Problem>(
         iterations += 1;
         let relative_decrease = (cost - candidate_cost) / cost.max(f64::MIN_POSITIVE);
         state = candidate;
-        cost = linearise(problem, &state, &mut jac, &mut res)?;
+        current = match candidate_equations {
+            Some(eq) => eq,
+            None => linearised(problem, &state, &mut dense)?,
+        };
         let largest = step.amax();
         if largest < options.step_threshold {
             let termination = Termination::StepConverged {
                 step: largest,
                 threshold: options.step_threshold,
             };
-            return end(state, termination, iterations, cost);
+            return end(state, termination, iterations, current.cost);
         }
         if relative_decrease < options.cost_threshold {
             let termination = Termination::CostConverged {
                 relative_decrease,
                 threshold: options.cost_threshold,
             };
-            return end(state, termination, iterations, cost);
+            return end(state, termination, iterations, current.cost);
         }
     }
 }

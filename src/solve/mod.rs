@@ -87,16 +87,23 @@ pub struct Observation {
 
 /// Applies the robot's forward kinematics to every measurement. Their joint count must
 /// already have been checked against the robot (`MeasurementLog::check_joint_count`).
+/// The measurements of a stop usually follow each other with the same joint reading: the
+/// chain is computed once for them (a tenth of the work on the published logs).
 pub fn observations(robot: &RobotModel, measurements: &[Measurement]) -> Vec<Observation> {
-    measurements
-        .iter()
-        .map(|m| Observation {
+    let mut out: Vec<Observation> = Vec::with_capacity(measurements.len());
+    for (i, m) in measurements.iter().enumerate() {
+        let base_from_flange = match out.last() {
+            Some(previous) if measurements[i - 1].q_rad == m.q_rad => previous.base_from_flange,
+            _ => robot.base_from_flange(&m.q_rad),
+        };
+        out.push(Observation {
             stop: m.stop,
-            base_from_flange: robot.base_from_flange(&m.q_rad),
+            base_from_flange,
             position_mm: m.position_mm,
             rotation: m.rotation,
-        })
-        .collect()
+        });
+    }
+    out
 }
 
 /// Refuses a solve of `unknowns` from `rows` equations a measurement that has fewer

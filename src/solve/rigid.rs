@@ -15,7 +15,7 @@
 //! with `OrientationWeight::Auto` it is estimated from the data instead (position residual rms
 //! over orientation residual rms, re-solved until stable). Pure.
 
-use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, SVector, Vector3};
 
 use super::initial::{initial_guess, InitialGuess};
 use super::lm::{self, LmOptions};
@@ -198,11 +198,80 @@ impl State {
 
 struct Problem<'a> {
     observations: &'a [Observation],
-    /// Each measurement's base_from_flange, split once.
-    base_from_flange: Vec<SplitPose>,
+    /// Consecutive measurements of one stop at one joint reading: the model's prediction and
+    /// its Jacobian are the same for all of them (see [`Problem::sums`]).
+    runs: Vec<Run>,
     layout: Layout,
     weight_mm_per_rad: f64,
     loss: RobustLoss,
+}
+
+/// Measurements `start..end`, of one stop, with one base_from_flange (split once).
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    start: usize,
+    end: usize,
+    stop: i64,
+    base_from_flange: SplitPose,
+}
+
+/// The most parameters of the rigid model (9, 3 of tool rotation, 1 of scale).
+const MAX_PARAMETERS: usize = 13;
+type Wide = SMatrix<f64, MAX_PARAMETERS, MAX_PARAMETERS>;
+
+/// With this many measurements or more, a pass is summed on threads (below, a thread costs
+/// about what it saves).
+const PARALLEL_SUMS_MIN_MEASUREMENTS: usize = 2000;
+/// The fixed parts of a pass summed on threads.
+const SUM_PARTS: usize = 4;
+
+/// A part of a pass's sums (see [`Problem::sums`]).
+struct PartSums {
+    jtj: Wide,
+    gradient: SVector<f64, MAX_PARAMETERS>,
+    cost: f64,
+    weighted_ss: f64,
+    position_ss_mm2: f64,
+    orientation_ss_rad2: f64,
+    run_scores: Vec<(i64, DVector<f64>)>,
+}
+
+impl PartSums {
+    fn zero() -> Self {
+        PartSums {
+            jtj: Wide::zeros(),
+            gradient: SVector::zeros(),
+            cost: 0.0,
+            weighted_ss: 0.0,
+            position_ss_mm2: 0.0,
+            orientation_ss_rad2: 0.0,
+            run_scores: Vec::new(),
+        }
+    }
+
+    fn add(&mut self, other: PartSums) {
+        self.jtj += other.jtj;
+        self.gradient += other.gradient;
+        self.cost += other.cost;
+        self.weighted_ss += other.weighted_ss;
+        self.position_ss_mm2 += other.position_ss_mm2;
+        self.orientation_ss_rad2 += other.orientation_ss_rad2;
+        self.run_scores.extend(other.run_scores);
+    }
+}
+
+/// What one pass over the measurements sums at a state.
+struct Sums {
+    normal: lm::NormalEquations,
+    /// The squared norm of the loss-weighted residual (sum of w |r|^2 over the blocks).
+    weighted_ss: f64,
+    /// Sums of the raw position residuals' squares (mm^2) and of the orientation residuals'
+    /// (rad^2, before the weight).
+    position_ss_mm2: f64,
+    orientation_ss_rad2: f64,
+    /// Each run's part of the gradient (J^T W r of its rows), when asked for: the scores the
+    /// clustered covariance sums by stop.
+    run_scores: Vec<(i64, DVector<f64>)>,
 }
 
 impl<'a> Problem<'a> {
@@ -212,12 +281,26 @@ impl<'a> Problem<'a> {
         weight_mm_per_rad: f64,
         loss: RobustLoss,
     ) -> Self {
+        let mut runs: Vec<Run> = Vec::new();
+        for (i, o) in observations.iter().enumerate() {
+            match runs.last_mut() {
+                Some(run)
+                    if run.stop == o.stop
+                        && observations[i - 1].base_from_flange == o.base_from_flange =>
+                {
+                    run.end = i + 1
+                }
+                _ => runs.push(Run {
+                    start: i,
+                    end: i + 1,
+                    stop: o.stop,
+                    base_from_flange: SplitPose::from_pose(&o.base_from_flange),
+                }),
+            }
+        }
         Problem {
             observations,
-            base_from_flange: observations
-                .iter()
-                .map(|o| SplitPose::from_pose(&o.base_from_flange))
-                .collect(),
+            runs,
             layout,
             weight_mm_per_rad,
             loss,
@@ -226,23 +309,190 @@ impl<'a> Problem<'a> {
 
     /// Per-component rms of the raw position (mm) and orientation (rad) residuals.
     fn residual_rms(&self, s: &State) -> (f64, Option<f64>) {
-        use lm::Problem as _;
-        let mut res = DVector::zeros(self.residual_count());
-        let Ok(()) = self.evaluate(s, &mut res, None);
-        let rows = self.layout.rows_per_measurement();
+        self.rms_of(&self.sums(s, false))
+    }
+
+    fn rms_of(&self, sums: &Sums) -> (f64, Option<f64>) {
         let n = self.observations.len() as f64;
-        let (mut pos, mut rot) = (0.0, 0.0);
-        for i in 0..self.observations.len() {
-            pos += res.rows(rows * i, 3).norm_squared();
-            if self.layout.tool_rotation {
-                rot += res.rows(rows * i + 3, 3).norm_squared();
+        (
+            (sums.position_ss_mm2 / n).sqrt(),
+            self.layout
+                .tool_rotation
+                .then(|| (sums.orientation_ss_rad2 / n).sqrt()),
+        )
+    }
+
+    /// One pass over the measurements: the normal equations, the cost and the residuals' sums,
+    /// without the stacked Jacobian. Within a run the position rows' Jacobian is one 3 x n
+    /// block J_p, so its rows add (sum of w) J_p^T J_p and J_p^T (sum of w r); an orientation
+    /// row block is [Jr A, Jr] in the base and tool rotation columns, Jr = w Jl^-1(phi)^T of its
+    /// own residual and A the run's tool_from_base rotation, so it adds A^T M A, A^T M, M A and M
+    /// with M the sum of weight Jr^T Jr. Equal to the loop's dense path up to rounding
+    /// (`own_normal_equations_equal_the_dense_ones`).
+    /// The runs are summed in [`SUM_PARTS`] fixed parts, on threads where there are cores, and
+    /// the parts added in order: the result does not depend on the machine's core count.
+    fn sums(&self, s: &State, with_scores: bool) -> Sums {
+        let n = self.layout.len();
+        let parts = if self.observations.len() >= PARALLEL_SUMS_MIN_MEASUREMENTS {
+            SUM_PARTS
+        } else {
+            1
+        };
+        let bounds: Vec<&[Run]> = (0..parts)
+            .map(|k| &self.runs[self.runs.len() * k / parts..self.runs.len() * (k + 1) / parts])
+            .collect();
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |t| t.get())
+            .min(parts);
+        let mut partial: Vec<Option<PartSums>> = (0..parts).map(|_| None).collect();
+        if threads < 2 {
+            for (k, runs) in bounds.iter().enumerate() {
+                partial[k] = Some(self.part_sums(s, runs, with_scores));
+            }
+        } else {
+            // Thread t sums parts t, t + threads, ...
+            let by_thread: Vec<Vec<(usize, PartSums)>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = (1..threads)
+                    .map(|t| {
+                        let bounds = &bounds;
+                        scope.spawn(move || {
+                            (t..parts)
+                                .step_by(threads)
+                                .map(|k| (k, self.part_sums(s, bounds[k], with_scores)))
+                                .collect::<Vec<_>>()
+                        })
+                    })
+                    .collect();
+                let mut all = vec![(0..parts)
+                    .step_by(threads)
+                    .map(|k| (k, self.part_sums(s, bounds[k], with_scores)))
+                    .collect::<Vec<_>>()];
+                all.extend(handles.into_iter().map(|h| {
+                    h.join()
+                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                }));
+                all
+            });
+            for (k, part) in by_thread.into_iter().flatten() {
+                partial[k] = Some(part);
             }
         }
+        let mut total = PartSums::zero();
+        for part in partial.into_iter().flatten() {
+            total.add(part);
+        }
+        if self.loss == RobustLoss::None {
+            total.cost = 0.5 * total.weighted_ss; // as the loop sums it without a loss
+        }
+        Sums {
+            normal: lm::NormalEquations {
+                jtj: DMatrix::from_fn(n, n, |i, j| total.jtj[(i, j)]),
+                gradient: DVector::from_fn(n, |i, _| total.gradient[i]),
+                cost: total.cost,
+            },
+            weighted_ss: total.weighted_ss,
+            position_ss_mm2: total.position_ss_mm2,
+            orientation_ss_rad2: total.orientation_ss_rad2,
+            run_scores: total.run_scores,
+        }
+    }
+
+    /// [`Self::sums`] of some of the runs, in the 13-parameter layout (zero beyond n).
+    fn part_sums(&self, s: &State, runs: &[Run], with_scores: bool) -> PartSums {
+        let layout = self.layout;
+        let n = layout.len();
         let w = self.weight_mm_per_rad;
-        (
-            (pos / n).sqrt(),
-            self.layout.tool_rotation.then(|| (rot / n).sqrt() / w),
-        )
+        let scale = 1.0 + s.scale_error;
+        let (world_from_base, flange_from_tool) = (&s.world_from_base, &s.flange_from_tool);
+        let mut jtj = Wide::zeros();
+        let mut gradient = SVector::<f64, MAX_PARAMETERS>::zeros();
+        let (mut cost, mut weighted_ss, mut position_ss_mm2, mut orientation_ss_rad2) =
+            (0.0, 0.0, 0.0, 0.0);
+        let mut run_scores = Vec::with_capacity(if with_scores { runs.len() } else { 0 });
+        for run in runs {
+            let base_from_flange = &run.base_from_flange;
+            let in_base = base_from_flange.apply(&flange_from_tool.translation_mm);
+            let in_world = world_from_base.apply(&in_base);
+            let predicted = scale * in_world;
+            let world_from_flange_rotation = world_from_base.rotation * base_from_flange.rotation;
+            let mut jp = SMatrix::<f64, 3, MAX_PARAMETERS>::zeros();
+            jp.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&(scale * Matrix3::identity()));
+            jp.fixed_view_mut::<3, 3>(0, 3)
+                .copy_from(&(-scale * world_from_base.rotation * skew(&in_base)));
+            jp.fixed_view_mut::<3, 3>(0, 6)
+                .copy_from(&(scale * world_from_flange_rotation));
+            if layout.scale {
+                jp.fixed_view_mut::<3, 1>(0, layout.scale_index())
+                    .copy_from(&in_world);
+            }
+            let (mut sum_w, mut sum_wr) = (0.0, Vector3::zeros());
+            let (mut m, mut g) = (Matrix3::zeros(), Vector3::zeros());
+            let world_from_tool_rotation = world_from_flange_rotation * flange_from_tool.rotation;
+            let tool_from_base_rotation =
+                (base_from_flange.rotation * flange_from_tool.rotation).transpose();
+            for obs in &self.observations[run.start..run.end] {
+                let r = predicted - obs.position_mm;
+                let norm = r.norm();
+                let weight = self.loss.weight(norm);
+                cost += self.loss.cost(norm);
+                sum_w += weight;
+                sum_wr += weight * r;
+                weighted_ss += weight * norm * norm;
+                position_ss_mm2 += norm * norm;
+                if layout.tool_rotation {
+                    let measured = obs.rotation.expect(
+                        "layout has tool rotation only when every measurement has an orientation",
+                    );
+                    let phi = log_so3(&(measured.transpose() * world_from_tool_rotation));
+                    let r = w * phi;
+                    let norm = r.norm();
+                    let weight = self.loss.weight(norm);
+                    cost += self.loss.cost(norm);
+                    weighted_ss += weight * norm * norm;
+                    orientation_ss_rad2 += phi.norm_squared();
+                    let jr = w * left_jacobian_inverse_so3(&phi).transpose();
+                    let jr_t = jr.transpose();
+                    m += weight * (jr_t * jr);
+                    g += weight * (jr_t * r);
+                }
+            }
+            let mut run_jtj = sum_w * (jp.transpose() * jp);
+            let mut run_gradient = jp.transpose() * sum_wr;
+            if layout.tool_rotation {
+                let a = tool_from_base_rotation;
+                let (at_m, m_a) = (a.transpose() * m, m * a);
+                let mut block = run_jtj.fixed_view_mut::<3, 3>(3, 3);
+                block += at_m * a;
+                let mut block = run_jtj.fixed_view_mut::<3, 3>(3, 9);
+                block += at_m;
+                let mut block = run_jtj.fixed_view_mut::<3, 3>(9, 3);
+                block += m_a;
+                let mut block = run_jtj.fixed_view_mut::<3, 3>(9, 9);
+                block += m;
+                let mut part = run_gradient.fixed_rows_mut::<3>(3);
+                part += a.transpose() * g;
+                let mut part = run_gradient.fixed_rows_mut::<3>(9);
+                part += g;
+            }
+            jtj += run_jtj;
+            gradient += run_gradient;
+            if with_scores {
+                run_scores.push((
+                    run.stop,
+                    DVector::from_column_slice(&run_gradient.as_slice()[..n]),
+                ));
+            }
+        }
+        PartSums {
+            jtj,
+            gradient,
+            cost,
+            weighted_ss,
+            position_ss_mm2,
+            orientation_ss_rad2,
+            run_scores,
+        }
     }
 }
 
@@ -280,12 +530,12 @@ impl lm::Problem for Problem<'_> {
         let (world_from_base, flange_from_tool) = (&s.world_from_base, &s.flange_from_tool);
         let n = layout.len();
         // Every entry is written, the zeros of each block too: no pass over the whole matrix.
-        for (i, (obs, base_from_flange)) in self
-            .observations
+        let measurements = self
+            .runs
             .iter()
-            .zip(&self.base_from_flange)
-            .enumerate()
-        {
+            .flat_map(|run| (run.start..run.end).map(move |i| (i, &run.base_from_flange)));
+        for (i, base_from_flange) in measurements {
+            let obs = &self.observations[i];
             let row = rows * i;
             // The tool rig's origin, right to left along
             // world_from_base * base_from_flange * flange_from_tool.
@@ -333,6 +583,10 @@ impl lm::Problem for Problem<'_> {
 
     fn retract(&self, s: &State, step: &DVector<f64>) -> State {
         s.plus(step, self.layout)
+    }
+
+    fn normal_equations(&self, s: &State) -> Option<Result<lm::NormalEquations, Self::Error>> {
+        Some(Ok(self.sums(s, false).normal))
     }
 }
 
@@ -411,14 +665,11 @@ fn report(
     use lm::Problem as _;
     let layout = problem.layout;
     let (n, m) = (problem.parameter_count(), problem.residual_count());
-    let mut jac = DMatrix::zeros(m, n);
-    let mut res = DVector::zeros(m);
-    let Ok(_) = lm::linearise(problem, state, &mut jac, &mut res);
-    let (jtj, _) = lm::normal_equations(&jac, &res);
+    let sums = problem.sums(state, true);
     let names = layout.names();
-    let mut covariance = Covariance::from_normal_matrix(names.clone(), &jtj, res.norm_squared(), m);
-    let stops: Vec<i64> = problem.observations.iter().map(|o| o.stop).collect();
-    covariance.cluster_by_stop(&jac, &res, layout.rows_per_measurement(), &stops);
+    let mut covariance =
+        Covariance::from_normal_matrix(names.clone(), &sums.normal.jtj, sums.weighted_ss, m);
+    covariance.cluster_scores_by_stop(&sums.run_scores, problem.observations.len());
     let stop_count = distinct_stops(problem.observations);
     covariance.require_redundancy(Redundancy {
         stops: stop_count,
@@ -446,7 +697,7 @@ fn report(
         });
     }
 
-    let (pos_rms_component, rot_rms) = problem.residual_rms(state);
+    let (pos_rms_component, rot_rms) = problem.rms_of(&sums);
     let spread_mm = measurement_spread_mm(problem.observations);
     // A residual that says the model explains nothing comes first: it is not the path's fault.
     let mut findings: Vec<String> = residual_scale_finding(pos_rms_component, spread_mm)
@@ -548,5 +799,109 @@ pub mod check {
             weight_mm_per_rad,
         )
         .0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::RobotModel;
+    use crate::sim::synthetic::{self, Recording};
+    use lm::Problem as _;
+
+    /// A UR3 log with 3 measurements per stop, some stops split in two runs (order shuffled
+    /// by pairs), and a few outliers for the losses to act on.
+    fn observations(stops: usize, with_orientations: bool) -> Vec<Observation> {
+        let robot = RobotModel::preset("ur3").unwrap();
+        let recording = Recording {
+            stops,
+            measurements_per_stop: 3,
+            with_orientations,
+            ..Recording::default()
+        };
+        let cell = synthetic::published_like_ur3_cell();
+        let mut log = cell.record(&recording, &mut synthetic::rng_from_seed(3));
+        for (i, m) in log.iter_mut().enumerate() {
+            if i % 17 == 0 {
+                m.position_mm.x += 25.0;
+            }
+        }
+        for pair in (0..log.len() - 4).step_by(9) {
+            log.swap(pair + 1, pair + 4);
+        }
+        solve::observations(&robot, &log)
+    }
+
+    use super::super as solve;
+
+    #[test]
+    fn own_normal_equations_equal_the_dense_ones() {
+        let losses = [
+            RobustLoss::None,
+            RobustLoss::Huber { scale_mm: 1.0 },
+            RobustLoss::Cauchy { scale_mm: 2.0 },
+        ];
+        // 120 measurements summed in one part; 2100 in parts, on threads where there are cores.
+        for (stops, with_orientation) in [(40, true), (40, false), (700, true)] {
+            let observations = observations(stops, with_orientation);
+            for fit_scale in [false, true] {
+                for loss in losses {
+                    let layout = Layout {
+                        tool_rotation: with_orientation,
+                        scale: fit_scale,
+                    };
+                    let problem = Problem::new(&observations, layout, 80.0, loss);
+                    assert!(problem.runs.len() > stops, "some stops are split in runs");
+                    // Away from the solution, so every block's weight and phi differ.
+                    let guess = initial_guess(&observations).unwrap();
+                    let mut state = State::from_guess(&guess, 0.002);
+                    state.world_from_base.translation_mm.x += 3.0;
+                    state.flange_from_tool.rotation =
+                        state.flange_from_tool.rotation * exp_so3(&Vector3::new(0.01, -0.02, 0.0));
+                    let (n, m) = (problem.parameter_count(), problem.residual_count());
+                    let mut jac = DMatrix::zeros(m, n);
+                    let mut res = DVector::zeros(m);
+                    let Ok(cost) = lm::linearise(&problem, &state, &mut jac, &mut res);
+                    let (jtj, gradient) = lm::normal_equations(&jac, &res);
+                    let sums = problem.sums(&state, true);
+                    let case =
+                        format!("orientation {with_orientation}, scale {fit_scale}, {loss:?}");
+                    let relative = |a: f64, b: f64| (a - b).abs() / b.abs().max(1.0);
+                    assert!(relative(sums.normal.cost, cost) < 1e-10, "{case}");
+                    assert!(
+                        relative(sums.weighted_ss, res.norm_squared()) < 1e-10,
+                        "{case}"
+                    );
+                    let scale = jtj.amax();
+                    assert!((&sums.normal.jtj - &jtj).amax() < 1e-10 * scale, "{case}");
+                    assert!(
+                        (&sums.normal.gradient - &gradient).amax() < 1e-10 * gradient.amax(),
+                        "{case}"
+                    );
+                    // The clustered covariance from run scores, against the dense one.
+                    let names = layout.names();
+                    let mut dense =
+                        Covariance::from_normal_matrix(names.clone(), &jtj, res.norm_squared(), m);
+                    let stops: Vec<i64> = observations.iter().map(|o| o.stop).collect();
+                    assert!(dense.cluster_by_stop(
+                        &jac,
+                        &res,
+                        layout.rows_per_measurement(),
+                        &stops
+                    ));
+                    let mut own = Covariance::from_normal_matrix(
+                        names,
+                        &sums.normal.jtj,
+                        sums.weighted_ss,
+                        m,
+                    );
+                    assert!(own.cluster_scores_by_stop(&sums.run_scores, observations.len()));
+                    for i in 0..n {
+                        let (a, b) = (own.std(i).unwrap(), dense.std(i).unwrap());
+                        assert!((a - b).abs() < 1e-8 * b, "{case}: std {i}: {a} vs {b}");
+                    }
+                }
+            }
+        }
     }
 }

@@ -197,18 +197,37 @@ impl Covariance {
         rows: usize,
         stops: &[i64],
     ) -> bool {
+        let scores: Vec<(i64, DVector<f64>)> = (0..stops.len())
+            .map(|i| {
+                (
+                    stops[i],
+                    jac.rows(rows * i, rows).tr_mul(&res.rows(rows * i, rows)),
+                )
+            })
+            .collect();
+        self.cluster_scores_by_stop(&scores, stops.len())
+    }
+
+    /// [`Self::cluster_by_stop`] from scores already summed in part: `scores` holds (stop,
+    /// J^T r of some of its rows) pairs, several per stop allowed, in any order, over
+    /// `measurements` measurements (a model that sums its normal equations itself gives one
+    /// per run of a stop's measurements).
+    pub fn cluster_scores_by_stop(
+        &mut self,
+        scores: &[(i64, DVector<f64>)],
+        measurements: usize,
+    ) -> bool {
         let n = self.names.len();
-        let mut order: Vec<usize> = (0..stops.len()).collect();
-        order.sort_by_key(|&i| stops[i]);
+        let mut order: Vec<usize> = (0..scores.len()).collect();
+        order.sort_by_key(|&i| scores[i].0);
         let mut meat = DMatrix::zeros(n, n);
         let mut clusters = 0usize;
         let mut k = 0;
         while k < order.len() {
-            let stop = stops[order[k]];
+            let stop = scores[order[k]].0;
             let mut score = DVector::zeros(n);
-            while k < order.len() && stops[order[k]] == stop {
-                let i = order[k];
-                score += jac.rows(rows * i, rows).tr_mul(&res.rows(rows * i, rows));
+            while k < order.len() && scores[order[k]].0 == stop {
+                score += &scores[order[k]].1;
                 k += 1;
             }
             meat += &score * score.transpose();
@@ -216,7 +235,7 @@ impl Covariance {
         }
         // Only needed with repeated measurements, and only trustworthy with many more clusters
         // than parameters.
-        if clusters == stops.len() || clusters < 2 * n {
+        if clusters == measurements || clusters < 2 * n {
             return false;
         }
         let correction = clusters as f64 / (clusters - 1) as f64;

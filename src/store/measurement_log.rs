@@ -111,36 +111,33 @@ impl MeasurementLog {
         }
         let mut reader = csv::ReaderBuilder::new()
             .has_headers(true)
-            .trim(csv::Trim::All)
             .from_reader(bytes);
         let header: Vec<String> = reader
-            .headers()
+            .byte_headers()
             .map_err(|e| LogError::Header {
                 path: path.into(),
-                message: e.to_string(),
+                message: csv_error_message(&e),
             })?
             .iter()
-            .map(str::to_string)
-            .collect();
+            .map(|name| {
+                std::str::from_utf8(name.trim_ascii())
+                    .map(str::to_string)
+                    .map_err(|_| LogError::Header {
+                        path: path.into(),
+                        message: "not valid UTF-8 text".into(),
+                    })
+            })
+            .collect::<Result<_, _>>()?;
         let columns = Columns::from_header(&header, path)?;
-        let mut measurements = Vec::new();
-        let mut lines = Vec::new();
-        for record in reader.records() {
-            let record = record.map_err(|e| {
-                let line = e.position().map_or(0, |p| p.line());
-                LogError::Row {
-                    path: path.into(),
-                    line,
-                    message: csv_error_message(&e),
-                }
-            })?;
-            let line = record.position().map_or(0, |p| p.line());
-            if record.iter().all(str::is_empty) {
-                continue; // a blank line, e.g. at the end of a hand-edited file
-            }
-            measurements.push(columns.measurement(&record, &header, line, path)?);
-            lines.push(line);
-        }
+        let body_start = reader.position().byte() as usize;
+        let first_line = reader.position().line();
+        let rows = Rows {
+            columns: &columns,
+            header: &header,
+            path,
+        };
+        let (measurements, lines) =
+            rows.parse_body(&bytes[body_start.min(bytes.len())..], first_line)?;
         if measurements.is_empty() {
             return Err(LogError::Content {
                 path: path.into(),
@@ -211,6 +208,190 @@ impl MeasurementLog {
     }
 }
 
+/// Logs of more bytes than this are parsed on several threads (a 7500-row published log is
+/// 3.5 MB; below about 1000 rows a thread costs more than it saves).
+const PARALLEL_PARSE_MIN_BYTES: usize = 256 * 1024;
+/// At most this many parse threads.
+const MAX_PARSE_THREADS: usize = 4;
+
+/// The rows after the header, read against its columns.
+struct Rows<'a> {
+    columns: &'a Columns,
+    header: &'a [String],
+    path: &'a str,
+}
+
+type ParsedRows = (Vec<Measurement>, Vec<u64>);
+
+impl Rows<'_> {
+    /// The measurements of `body` (the file after its header line; its first line is line
+    /// `first_line` of the file) and their lines. A log without quotes is read line by line,
+    /// split at commas (a row is then one line, and nothing a CSV reader does is left out:
+    /// the csv crate's reader took two thirds of a 7500-row parse), and a large one is cut at
+    /// line ends into a part per thread; the first error in file order is the one reported,
+    /// as a single pass would. Anything else goes through the csv crate's reader.
+    fn parse_body(&self, body: &[u8], first_line: u64) -> Result<ParsedRows, LogError> {
+        // No quotes, and line ends of \n or \r\n only (a lone \r ends a line too, for a CSV
+        // reader).
+        let plain = memchr::memchr(b'"', body).is_none()
+            && memchr::memchr_iter(b'\r', body).all(|i| body.get(i + 1) == Some(&b'\n'));
+        if !plain {
+            return self.parse_with_reader(body, first_line);
+        }
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(MAX_PARSE_THREADS)
+            .min(body.len() / PARALLEL_PARSE_MIN_BYTES)
+            .max(1);
+        let mut parts: Vec<(&[u8], u64)> = Vec::with_capacity(threads);
+        let (mut start, mut line) = (0, first_line);
+        for k in 1..=threads {
+            let target = (body.len() * k / threads).max(start);
+            let end = match memchr::memchr(b'\n', &body[target..]) {
+                Some(i) if k < threads => target + i + 1,
+                _ => body.len(),
+            };
+            if end > start {
+                parts.push((&body[start..end], line));
+                line += memchr::memchr_iter(b'\n', &body[start..end]).count() as u64;
+            }
+            start = end;
+        }
+        if parts.len() < 2 {
+            return self.parse_lines(body, first_line);
+        }
+        let results: Vec<Result<ParsedRows, LogError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = parts
+                .iter()
+                .map(|&(part, line)| scope.spawn(move || self.parse_lines(part, line)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                })
+                .collect()
+        });
+        let mut results = results.into_iter();
+        let (mut measurements, mut lines) = results.next().expect("two parts or more")?;
+        let rest: Vec<ParsedRows> = results.collect::<Result<_, _>>()?;
+        let total: usize = rest.iter().map(|(m, _)| m.len()).sum();
+        measurements.reserve_exact(total);
+        lines.reserve_exact(total);
+        for (m, l) in rest {
+            measurements.extend(m);
+            lines.extend(l);
+        }
+        Ok((measurements, lines))
+    }
+
+    /// Rows without quotes, one per line (`\n` or `\r\n`), fields split at commas.
+    fn parse_lines(&self, part: &[u8], first_line: u64) -> Result<ParsedRows, LogError> {
+        let mut rows = self.collector();
+        let line_count = memchr::memchr_iter(b'\n', part).count() + 1;
+        rows.measurements.reserve_exact(line_count);
+        rows.lines.reserve_exact(line_count);
+        let mut fields: Vec<&[u8]> = Vec::with_capacity(self.header.len());
+        let (mut start, mut line) = (0, first_line);
+        while start < part.len() {
+            let end = memchr::memchr(b'\n', &part[start..]).map_or(part.len(), |i| start + i);
+            let text = &part[start..end];
+            let text = text.strip_suffix(b"\r").unwrap_or(text);
+            // An empty line is no record, for a CSV reader too.
+            if !text.is_empty() {
+                fields.clear();
+                let mut field_start = 0;
+                for comma in memchr::memchr_iter(b',', text) {
+                    fields.push(&text[field_start..comma]);
+                    field_start = comma + 1;
+                }
+                fields.push(&text[field_start..]);
+                rows.row(&fields, line)?;
+            }
+            (start, line) = (end + 1, line + 1);
+        }
+        Ok(rows.done())
+    }
+
+    /// Any rows, through the csv crate's reader (quoted fields, lone \r line ends).
+    fn parse_with_reader(&self, part: &[u8], first_line: u64) -> Result<ParsedRows, LogError> {
+        let path = self.path;
+        let mut reader = csv::ReaderBuilder::new()
+            .has_headers(false)
+            .flexible(true)
+            .from_reader(part);
+        let mut rows = self.collector();
+        let mut record = csv::ByteRecord::new();
+        loop {
+            let more = reader.read_byte_record(&mut record).map_err(|e| {
+                let line = e.position().map_or(0, |p| p.line() + first_line - 1);
+                LogError::Row {
+                    path: path.into(),
+                    line,
+                    message: csv_error_message(&e),
+                }
+            })?;
+            if !more {
+                break;
+            }
+            let line = record.position().map_or(0, |p| p.line() + first_line - 1);
+            let fields: Vec<&[u8]> = record.iter().collect();
+            rows.row(&fields, line)?;
+        }
+        Ok(rows.done())
+    }
+
+    fn collector(&self) -> RowCollector<'_> {
+        RowCollector {
+            rows: self,
+            measurements: Vec::new(),
+            lines: Vec::new(),
+        }
+    }
+}
+
+/// The measurements of one part of the rows, as they are read.
+struct RowCollector<'a> {
+    rows: &'a Rows<'a>,
+    measurements: Vec<Measurement>,
+    lines: Vec<u64>,
+}
+
+impl RowCollector<'_> {
+    /// One record's fields, at `line` of the file: as many as the header's, and a record of
+    /// empty fields is a blank line.
+    fn row(&mut self, fields: &[&[u8]], line: u64) -> Result<(), LogError> {
+        let Rows {
+            columns,
+            header,
+            path,
+        } = *self.rows;
+        if fields.len() != header.len() {
+            return Err(LogError::Row {
+                path: path.into(),
+                line,
+                message: format!(
+                    "{} fields where the header has {}",
+                    fields.len(),
+                    header.len()
+                ),
+            });
+        }
+        if fields.iter().all(|field| field.trim_ascii().is_empty()) {
+            return Ok(()); // a blank line, e.g. at the end of a hand-edited file
+        }
+        self.measurements
+            .push(columns.measurement(fields, header, line, path)?);
+        self.lines.push(line);
+        Ok(())
+    }
+
+    fn done(self) -> ParsedRows {
+        (self.measurements, self.lines)
+    }
+}
+
 /// The measurements of one pose index must be one robot stop (the same joints), and no row may
 /// repeat another exactly.
 fn check_stops(measurements: &[Measurement], lines: &[u64], path: &str) -> Result<(), LogError> {
@@ -241,35 +422,51 @@ fn check_stops(measurements: &[Measurement], lines: &[u64], path: &str) -> Resul
     // (rows that differ only beyond its precision, or in columns it does not keep, included),
     // so a log reads back as itself once written (`write_native`).
     let with_rotation = native_with_rotation(measurements);
-    // Keyed without the orientation (a quaternion from a matrix is the costly part); rows
-    // alike in everything else are compared with it.
-    let mut alike: std::collections::HashMap<Vec<i64>, Vec<usize>> =
-        std::collections::HashMap::with_capacity(measurements.len());
-    for (i, m) in measurements.iter().enumerate() {
-        let rows = alike.entry(native_values(m, false)).or_default();
-        let earlier = match (with_rotation, rows.first()) {
-            (_, None) => None,
-            (false, Some(&e)) => Some(e),
-            (true, Some(_)) => {
-                let full = native_values(m, true);
-                rows.iter()
-                    .copied()
-                    .find(|&e| native_values(&measurements[e], true) == full)
+    // Rows sorted by a hash of those values without the orientation (no allocation per row,
+    // and a quaternion from a matrix is the costly part); rows alike in it compared in full.
+    let mut keyed: Vec<(u64, usize)> = measurements
+        .iter()
+        .enumerate()
+        .map(|(i, m)| (native_hash_without_rotation(m), i))
+        .collect();
+    keyed.sort_unstable();
+    // The first row (in file order) that repeats an earlier one, and the earliest it repeats.
+    let mut first_repeat: Option<(usize, usize)> = None;
+    for alike in keyed.chunk_by(|a, b| a.0 == b.0).filter(|g| g.len() > 1) {
+        for (k, &(_, row)) in alike.iter().enumerate().skip(1) {
+            if first_repeat.is_some_and(|(r, _)| r < row) {
+                break;
             }
-        };
-        if let Some(earlier) = earlier {
-            return Err(LogError::Row {
-                path: path.into(),
-                line: lines[i],
-                message: format!(
-                    "repeats line {} (the same to 1e-6 mm and 1e-12, as a native log keeps it): one measurement written twice would count twice; remove the copy",
-                    lines[earlier]
-                ),
-            });
+            let values = native_values(&measurements[row], with_rotation);
+            let earlier = alike[..k]
+                .iter()
+                .map(|&(_, e)| e)
+                .find(|&e| native_values(&measurements[e], with_rotation) == values);
+            if let Some(earlier) = earlier {
+                first_repeat = Some((row, earlier));
+                break;
+            }
         }
-        rows.push(i);
+    }
+    if let Some((row, earlier)) = first_repeat {
+        return Err(LogError::Row {
+            path: path.into(),
+            line: lines[row],
+            message: format!(
+                "repeats line {} (the same to 1e-6 mm and 1e-12, as a native log keeps it): one measurement written twice would count twice; remove the copy",
+                lines[earlier]
+            ),
+        });
     }
     Ok(())
+}
+
+/// A hash of [`native_values`] without the orientation.
+fn native_hash_without_rotation(m: &Measurement) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut hasher = std::collections::hash_map::DefaultHasher::new();
+    for_each_native_value(m, false, |v| v.hash(&mut hasher));
+    hasher.finish()
 }
 
 fn csv_error_message(e: &csv::Error) -> String {
@@ -402,7 +599,7 @@ impl Columns {
 
     fn measurement(
         &self,
-        record: &csv::StringRecord,
+        record: &[&[u8]],
         header: &[String],
         line: u64,
         path: &str,
@@ -412,9 +609,11 @@ impl Columns {
         };
         let number = |index: usize| -> Result<f64, LogError> {
             let field_error = |message: String| field_error(index, message);
-            let text = record
+            let field = *record
                 .get(index)
                 .ok_or_else(|| field_error("missing value".into()))?;
+            let text = std::str::from_utf8(field.trim_ascii())
+                .map_err(|_| field_error("not valid UTF-8 text".into()))?;
             if text.is_empty() {
                 return Err(field_error("empty value".into()));
             }
@@ -534,16 +733,27 @@ const ANGLE_DECIMALS: u32 = 12;
 /// quaternion (w, x, y, z) and the joints in 1e-12. Two rows are written alike exactly when
 /// these are equal (the text is made from them), which is what a repeat is.
 fn native_values(m: &Measurement, with_rotation: bool) -> Vec<i64> {
-    let fixed = |v: f64, decimals: u32| (v * 10f64.powi(decimals as i32)).round() as i64;
     let mut values = Vec::with_capacity(8 + m.q_rad.len());
-    values.push(m.stop as i64);
-    values.extend(m.position_mm.iter().map(|v| fixed(*v, POSITION_DECIMALS)));
+    for_each_native_value(m, with_rotation, |v| values.push(v));
+    values
+}
+
+/// [`native_values`] one by one, in their order.
+fn for_each_native_value(m: &Measurement, with_rotation: bool, mut value: impl FnMut(i64)) {
+    let fixed = |v: f64, decimals: u32| (v * 10f64.powi(decimals as i32)).round() as i64;
+    value(m.stop);
+    for v in m.position_mm.iter() {
+        value(fixed(*v, POSITION_DECIMALS));
+    }
     if let (true, Some(r)) = (with_rotation, m.rotation) {
         let q = nalgebra::UnitQuaternion::from_matrix(&r);
-        values.extend([q.w, q.i, q.j, q.k].map(|v| fixed(v, ANGLE_DECIMALS)));
+        for v in [q.w, q.i, q.j, q.k] {
+            value(fixed(v, ANGLE_DECIMALS));
+        }
     }
-    values.extend(m.q_rad.iter().map(|v| fixed(*v, ANGLE_DECIMALS)));
-    values
+    for v in &m.q_rad {
+        value(fixed(*v, ANGLE_DECIMALS));
+    }
 }
 
 /// One row of a native log, without its newline (see [`native_values`]).
@@ -642,6 +852,70 @@ mod tests {
         )
         .unwrap();
         assert_eq!(log.layout, LogLayout::Native);
+    }
+
+    /// A native log of `rows` rows (4 measurements per stop), `\r\n` line ends when asked.
+    fn native_log(rows: usize, crlf: bool) -> String {
+        let end = if crlf { "\r\n" } else { "\n" };
+        let mut text = format!("\u{feff}pose,x_mm,y_mm,z_mm,q1,q2{end}");
+        for i in 0..rows {
+            let stop = i / 4;
+            text.push_str(&format!(
+                "{stop}, {}.25 ,{}.5,-{}.125,{},0.{}{end}",
+                100 + i,
+                i % 97,
+                i % 13,
+                (stop % 50) as f64 * 0.01,
+                stop % 10
+            ));
+            if i % 1000 == 999 {
+                text.push_str(end); // a blank line now and then
+            }
+        }
+        text
+    }
+
+    #[test]
+    fn a_large_log_reads_the_same_split_at_lines_on_threads_and_through_the_csv_reader() {
+        // 20000 rows (about 700 KB): parsed in parts on threads where there are cores.
+        for crlf in [false, true] {
+            let text = native_log(20_000, crlf);
+            assert!(text.len() > 2 * PARALLEL_PARSE_MIN_BYTES);
+            let plain = MeasurementLog::parse(text.as_bytes(), "t.csv").unwrap();
+            // A quoted header name sends the whole file through the csv crate's reader.
+            let quoted = text.replacen("q2", "\"q2\"", 1);
+            let read = MeasurementLog::parse(quoted.as_bytes(), "t.csv").unwrap();
+            assert_eq!(plain.measurements.len(), 20_000);
+            assert_eq!(plain.lines, read.lines);
+            assert_eq!(plain.lines[1000], 1003, "the blank line counts as a line");
+            for (a, b) in plain.measurements.iter().zip(&read.measurements) {
+                assert_eq!(
+                    (a.stop, a.position_mm, &a.q_rad),
+                    (b.stop, b.position_mm, &b.q_rad)
+                );
+            }
+            // The first error in file order, from whichever part holds it, with its line.
+            let mut lines: Vec<&str> = text.split_inclusive('\n').collect();
+            let bad_late = lines[15_000].replacen(",0.", ",x0.", 1);
+            let short_early = "7,1,2\n".to_string();
+            lines[15_000] = &bad_late;
+            let broken: String = lines.concat();
+            let e = MeasurementLog::parse(broken.as_bytes(), "t.csv")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("t.csv:15001: column 'q1' (column 5): 'x0."),
+                "{e}"
+            );
+            lines[5_000] = &short_early;
+            let broken: String = lines.concat();
+            for t in [broken.clone(), broken.replacen("q2", "\"q2\"", 1)] {
+                let e = MeasurementLog::parse(t.as_bytes(), "t.csv")
+                    .unwrap_err()
+                    .to_string();
+                assert_eq!(e, "t.csv:5001: 3 fields where the header has 6", "{e}");
+            }
+        }
     }
 
     #[test]
