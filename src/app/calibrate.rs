@@ -49,7 +49,7 @@ pub fn setup_of(session: &Session) -> CalibrationSetup {
 
 /// What became of one image of a session.
 enum FrameOutcome {
-    Observed(crate::vision::FrameObservation),
+    Observed(Box<crate::vision::FrameObservation>),
     /// Rejected, with the reason (unreadable, not the camera's size, no such camera).
     Rejected(String),
     /// The pipeline failed (OpenCV): the calibration stops there.
@@ -161,7 +161,7 @@ fn observe_frame(
         return FrameOutcome::Rejected(format!("camera index {} out of range", frame.camera));
     };
     match pipeline.process(image) {
-        Ok(observation) => FrameOutcome::Observed(observation.clone()),
+        Ok(observation) => FrameOutcome::Observed(Box::new(observation.clone())),
         Err(e @ VisionError::ImageSize { .. }) => FrameOutcome::Rejected(e.to_string()),
         Err(source) => FrameOutcome::Failed(source),
     }

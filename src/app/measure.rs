@@ -717,7 +717,7 @@ impl<'a> Run<'a> {
             })?;
         let tool = observation
             .pose_of(self.config.tool_rig_index())
-            .map(|p| tool_rig_view(&camera, &observation, p));
+            .map(|p| tool_rig_view(&camera, observation, p));
         let world_seen = observation.pose_of(self.config.world_rig_index()).is_some();
         self.rec.on_frame(now, frame, tool.as_ref(), world_seen)
     }

@@ -445,7 +445,7 @@ impl FrameWork {
             .tool_rig
             .and_then(|rig| observation.pose_of(rig))
             .filter(|p| !p.ambiguous)
-            .map(|p| tool_rig_view(&camera, &observation, p));
+            .map(|p| tool_rig_view(&camera, observation, p));
         for (slot, rig) in self.view_poses.iter_mut().zip(&self.component_rigs) {
             *slot = observation
                 .pose_of(*rig)

@@ -856,8 +856,7 @@ mod tests {
                     let guess = initial_guess(&observations).unwrap();
                     let mut state = State::from_guess(&guess, 0.002);
                     state.world_from_base.translation_mm.x += 3.0;
-                    state.flange_from_tool.rotation =
-                        state.flange_from_tool.rotation * exp_so3(&Vector3::new(0.01, -0.02, 0.0));
+                    state.flange_from_tool.rotation *= exp_so3(&Vector3::new(0.01, -0.02, 0.0));
                     let (n, m) = (problem.parameter_count(), problem.residual_count());
                     let mut jac = DMatrix::zeros(m, n);
                     let mut res = DVector::zeros(m);
