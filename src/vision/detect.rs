@@ -55,12 +55,44 @@ pub enum CornerRefinement {
     OpenCvSubpix,
 }
 
+/// How a large frame is searched for markers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Decimation {
+    /// Frames at least [`DECIMATION_MIN_WIDTH_PX`] twice over are searched on a copy reduced
+    /// by the largest power of two that keeps it that wide (a 4608x2592 frame at 4x, 1152x648),
+    /// and every marker's corners refined on the full frame (default).
+    Auto,
+    /// Searched at full resolution.
+    Off,
+}
+
+/// The narrowest a reduced copy is made (px): markers a 1280x720 camera detects on the same
+/// cell are as many pixels there, so what the detection finds does not change, and its cost
+/// is that of a 720p frame.
+pub const DECIMATION_MIN_WIDTH_PX: u32 = 1152;
+
+impl Decimation {
+    /// The reduction for a frame `width_px` wide (1: none).
+    pub fn factor_for(self, width_px: u32) -> u32 {
+        let mut factor = 1;
+        if self == Decimation::Auto {
+            while width_px / (2 * factor) >= DECIMATION_MIN_WIDTH_PX {
+                factor *= 2;
+            }
+        }
+        factor
+    }
+}
+
 /// ArUco detector for a fixed set of dictionaries, with reused OpenCV buffers.
 pub struct Detector {
     dictionaries: Vec<(DictionaryKind, Ptr<opencv::aruco::Dictionary>)>,
     params: Ptr<opencv::aruco::DetectorParameters>,
     refinement: CornerRefinement,
     camera: Option<CameraModel>,
+    decimation: Decimation,
+    /// The reduced copy of a large frame, reused.
+    reduced: GreyImage,
     scratch: DetectBuffers,
 }
 
@@ -108,6 +140,8 @@ impl Detector {
             params,
             refinement: CornerRefinement::EdgeLines,
             camera: None,
+            decimation: Decimation::Auto,
+            reduced: GreyImage::filled(1, 1, 0),
             scratch: DetectBuffers {
                 corners: Vector::new(),
                 ids: Vector::new(),
@@ -134,6 +168,11 @@ impl Detector {
             CornerRefinement::OpenCvSubpix => opencv::aruco::CORNER_REFINE_SUBPIX,
             _ => opencv::aruco::CORNER_REFINE_NONE,
         });
+    }
+
+    /// Chooses how large frames are searched (default [`Decimation::Auto`]).
+    pub fn set_decimation(&mut self, decimation: Decimation) {
+        self.decimation = decimation;
     }
 
     /// Only OpenCV's `detectMarkers` for every dictionary, results discarded: the baseline the
@@ -164,7 +203,22 @@ impl Detector {
     ) -> Result<(), VisionError> {
         out.markers.clear();
         out.dropped = 0;
-        let mat = image.as_mat()?;
+        // A large frame is searched on its reduced copy; OpenCV's corners there are mapped
+        // back (pixel u of the copy is centred on factor u + (factor - 1) / 2) and the edge fit
+        // works on the full frame. OpenCV's SUBPIX refinement would refine on the copy: it
+        // always searches the full frame.
+        let factor = match self.refinement {
+            CornerRefinement::OpenCvSubpix => 1,
+            _ => self.decimation.factor_for(image.width()),
+        };
+        let searched = if factor > 1 {
+            image.decimate_into(factor, &mut self.reduced);
+            &self.reduced
+        } else {
+            image
+        };
+        let (scale, offset) = (factor as f64, (factor as f64 - 1.0) / 2.0);
+        let mat = searched.as_mat()?;
         for (kind, dict) in &self.dictionaries {
             self.scratch.detect(&mat, dict, &self.params)?;
             for (k, id) in self.scratch.ids.iter().enumerate() {
@@ -178,12 +232,19 @@ impl Detector {
                 }
                 let mut c = [[0.0; 2]; 4];
                 for (j, p) in quad.iter().enumerate() {
-                    c[j] = [p.x as f64, p.y as f64];
+                    c[j] = [scale * p.x as f64 + offset, scale * p.y as f64 + offset];
                 }
                 let (corners_px, refined) = match self.refinement {
                     CornerRefinement::None | CornerRefinement::OpenCvSubpix => (c, false),
                     CornerRefinement::EdgeLines => {
-                        match refine_corners(image, &c, kind.cells(), self.camera.as_ref()) {
+                        let refine = |c: &[[f64; 2]; 4]| {
+                            refine_corners(image, c, kind.cells(), self.camera.as_ref())
+                        };
+                        // From a reduced copy's corners (up to a copy's pixel off) the fit
+                        // is run again from its own lines: its windows then sit as they do
+                        // on corners found at full resolution.
+                        match refine(&c) {
+                            Some(r) if factor > 1 => refine(&r).map_or((r, true), |r| (r, true)),
                             Some(r) => (r, true),
                             None => (c, false),
                         }

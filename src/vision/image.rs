@@ -64,6 +64,36 @@ impl GreyImage {
         self.data.resize(width as usize * height as usize, 0);
     }
 
+    /// This image reduced `factor` times in each direction into `out` (its buffer reused): each
+    /// pixel the mean of a `factor` x `factor` block, rounded; a partial block at the right or
+    /// bottom edge is left out. Pixel (u, v) of `out` is centred on (factor u + (factor - 1) / 2,
+    /// factor v + (factor - 1) / 2) here. `factor` 0 or 1 copies.
+    pub fn decimate_into(&self, factor: u32, out: &mut GreyImage) {
+        let f = (factor.max(1) as usize)
+            .min(self.width as usize)
+            .min(self.height as usize);
+        let (w, h) = (self.width as usize / f, self.height as usize / f);
+        out.resize_for(w as u32, h as u32);
+        let stride = self.width as usize;
+        let (area, half) = ((f * f) as u32, (f * f / 2) as u32);
+        // Block by block (no buffer: a frame loop may call this); the block's f rows stay in
+        // cache while a row of `out` is made.
+        for v in 0..h {
+            let rows = &self.data[v * f * stride..];
+            for (u, o) in out.data[v * w..(v + 1) * w].iter_mut().enumerate() {
+                let mut sum = 0u32;
+                for r in 0..f {
+                    let start = r * stride + u * f;
+                    sum += rows[start..start + f]
+                        .iter()
+                        .map(|&p| p as u32)
+                        .sum::<u32>();
+                }
+                *o = ((sum + half) / area) as u8;
+            }
+        }
+    }
+
     /// The pixel at column x, row y.
     pub fn get(&self, x: u32, y: u32) -> u8 {
         self.data[y as usize * self.width as usize + x as usize]
@@ -93,5 +123,34 @@ impl GreyImage {
             d[i + w + 1] as f64,
         );
         Some((a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + e * fx) * fy)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_decimated_image_holds_the_rounded_means_of_its_blocks() {
+        // 9 x 5 px, pixel (x, y) = 10 x + y: 2x gives 4 x 2 blocks (the last column and row
+        // are left out), each the mean of its four.
+        let data: Vec<u8> = (0..5)
+            .flat_map(|y| (0..9).map(move |x| 10 * x + y))
+            .collect();
+        let image = GreyImage::new(9, 5, data).unwrap();
+        let mut out = GreyImage::filled(1, 1, 0);
+        image.decimate_into(2, &mut out);
+        assert_eq!((out.width(), out.height()), (4, 2));
+        for v in 0..2u32 {
+            for u in 0..4u32 {
+                let mean = (10.0 * (2 * u) as f64 + 5.0) + (2 * v) as f64 + 0.5;
+                assert_eq!(out.get(u, v), mean.round() as u8, "({u}, {v})");
+            }
+        }
+        // Factors beyond the image's size reduce as far as it goes; 0 and 1 copy.
+        image.decimate_into(8, &mut out);
+        assert_eq!((out.width(), out.height()), (1, 1));
+        image.decimate_into(0, &mut out);
+        assert_eq!(out, image);
     }
 }

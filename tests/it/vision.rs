@@ -190,6 +190,82 @@ fn rendered_corners_are_accurate_and_unbiased() {
     );
 }
 
+#[test]
+fn a_12_mp_frame_searched_at_a_quarter_finds_the_same_markers_as_accurately() {
+    // The scene of `rendered_corners_are_accurate_and_unbiased` through a 4608x2592 camera of
+    // the same field of view (3.6 times the focal length): detection on the 1152x648 copy,
+    // the edge fit on the full frame, against the search at full resolution.
+    use cellwatch::vision::detect::Decimation;
+    let scale = 4608.0 / 1280.0;
+    let c720 = camera_720p();
+    let camera = CameraModel::new(
+        4608,
+        2592,
+        c720.fx_px * scale,
+        c720.fy_px * scale,
+        (c720.cx_px + 0.5) * scale - 0.5,
+        (c720.cy_px + 0.5) * scale - 0.5,
+        c720.distortion,
+    )
+    .unwrap();
+    let world = Rig::planar_grid("world", dict(), 2, 2, 70.0, 20.0, 0).unwrap();
+    let cube = Rig::cube("cube", dict(), 110.0, 70.0, 10).unwrap();
+    let board3d = Rig::gridboard_3d("board3d", dict(), 20).unwrap();
+    let all = [world.clone(), cube.clone(), board3d.clone()];
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut p_world = random_pose(&mut rng, 1200.0, 25.0, 150.0);
+    p_world.translation.vector.x -= 250.0;
+    let diag = exp_so3(&(Vector3::new(1.0, -1.0, 0.0).normalize() * (1.0f64 / 3f64.sqrt()).acos()));
+    let mut p_cube =
+        random_pose(&mut rng, 900.0, 15.0, 50.0) * pose_from_parts(&diag, &Vector3::zeros());
+    p_cube.translation.vector.x += 150.0;
+    let mut p_b3 = random_pose(&mut rng, 1000.0, 25.0, 50.0);
+    p_b3.translation.vector.x += 420.0;
+    p_b3.translation.vector.y += 80.0;
+    let rigs = vec![(world, p_world), (cube, p_cube), (board3d, p_b3)];
+    let options = RenderOptions {
+        supersampling: 2,
+        // The 720p optics' blur, in this sensor's pixels.
+        blur_sigma_px: RenderOptions::default().blur_sigma_px * scale,
+        ..RenderOptions::default()
+    };
+    let img = render_scene(&camera, &rigs, &options);
+    let mut results = Vec::new();
+    for decimation in [Decimation::Off, Decimation::Auto] {
+        let mut pipeline = FramePipeline::new(camera, &all).unwrap();
+        pipeline.detector_mut().set_decimation(decimation);
+        let mut stats = CornerStats {
+            errors: vec![],
+            radial: vec![],
+        };
+        let matched = corner_errors(&camera, &rigs, pipeline.process(&img).unwrap(), &mut stats);
+        let markers = &pipeline.detections().markers;
+        let refined = markers.iter().filter(|m| m.refined).count() - markers.len() + matched;
+        let rms_px = rms(&stats.errors);
+        eprintln!(
+            "4608x2592, search {decimation:?} (factor {}): {matched} markers matched, {refined} refined, corner rms {rms_px:.4} px",
+            decimation.factor_for(4608)
+        );
+        results.push((matched, refined, rms_px));
+    }
+    let ((full_matched, _, full_rms), (quarter_matched, quarter_refined, quarter_rms)) =
+        (results[0], results[1]);
+    assert_eq!(Decimation::Auto.factor_for(4608), 4);
+    assert!(
+        full_matched >= 8,
+        "{full_matched} markers at full resolution"
+    );
+    assert_eq!(quarter_matched, full_matched, "the same markers");
+    assert_eq!(
+        quarter_refined, quarter_matched,
+        "every marker's corners from the edge fit"
+    );
+    assert!(
+        quarter_rms <= 1.05 * full_rms + 0.005,
+        "corner rms {quarter_rms} px searched at a quarter, {full_rms} px at full resolution"
+    );
+}
+
 /// Position (mm) of the camera in the rig frame and rotation error (deg) between two poses.
 fn pose_errors(est: &Pose, truth: &Pose) -> (f64, f64) {
     let pos = (est.inverse().translation.vector - truth.inverse().translation.vector).norm();
