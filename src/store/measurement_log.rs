@@ -292,17 +292,23 @@ impl Rows<'_> {
         let line_count = memchr::memchr_iter(b'\n', part).count() + 1;
         rows.measurements.reserve_exact(line_count);
         rows.lines.reserve_exact(line_count);
-        let mut fields: Vec<&[u8]> = Vec::with_capacity(self.header.len());
+        let mut fields: Vec<&str> = Vec::with_capacity(self.header.len());
         let (mut start, mut line) = (0, first_line);
         while start < part.len() {
             let end = memchr::memchr(b'\n', &part[start..]).map_or(part.len(), |i| start + i);
-            let text = &part[start..end];
-            let text = text.strip_suffix(b"\r").unwrap_or(text);
+            let bytes = &part[start..end];
+            let bytes = bytes.strip_suffix(b"\r").unwrap_or(bytes);
             // An empty line is no record, for a CSV reader too.
-            if !text.is_empty() {
+            if !bytes.is_empty() {
+                // Text once per line, as the csv crate's `StringRecord` checks a record.
+                let text = std::str::from_utf8(bytes).map_err(|_| LogError::Row {
+                    path: self.path.into(),
+                    line,
+                    message: "not valid UTF-8 text".into(),
+                })?;
                 fields.clear();
                 let mut field_start = 0;
-                for comma in memchr::memchr_iter(b',', text) {
+                for comma in memchr::memchr_iter(b',', bytes) {
                     fields.push(&text[field_start..comma]);
                     field_start = comma + 1;
                 }
@@ -322,9 +328,9 @@ impl Rows<'_> {
             .flexible(true)
             .from_reader(part);
         let mut rows = self.collector();
-        let mut record = csv::ByteRecord::new();
+        let mut record = csv::StringRecord::new();
         loop {
-            let more = reader.read_byte_record(&mut record).map_err(|e| {
+            let more = reader.read_record(&mut record).map_err(|e| {
                 let line = e.position().map_or(0, |p| p.line() + first_line - 1);
                 LogError::Row {
                     path: path.into(),
@@ -336,7 +342,7 @@ impl Rows<'_> {
                 break;
             }
             let line = record.position().map_or(0, |p| p.line() + first_line - 1);
-            let fields: Vec<&[u8]> = record.iter().collect();
+            let fields: Vec<&str> = record.iter().collect();
             rows.row(&fields, line)?;
         }
         Ok(rows.done())
@@ -361,7 +367,7 @@ struct RowCollector<'a> {
 impl RowCollector<'_> {
     /// One record's fields, at `line` of the file: as many as the header's, and a record of
     /// empty fields is a blank line.
-    fn row(&mut self, fields: &[&[u8]], line: u64) -> Result<(), LogError> {
+    fn row(&mut self, fields: &[&str], line: u64) -> Result<(), LogError> {
         let Rows {
             columns,
             header,
@@ -462,11 +468,14 @@ fn check_stops(measurements: &[Measurement], lines: &[u64], path: &str) -> Resul
 }
 
 /// A hash of [`native_values`] without the orientation.
+/// A multiply-rotate mix, not a keyed hash: rows equal in it are compared in full, so its only
+/// job is to keep different rows apart, fast.
 fn native_hash_without_rotation(m: &Measurement) -> u64 {
-    use std::hash::{Hash, Hasher};
-    let mut hasher = std::collections::hash_map::DefaultHasher::new();
-    for_each_native_value(m, false, |v| v.hash(&mut hasher));
-    hasher.finish()
+    let mut hash = 0u64;
+    for_each_native_value(m, false, |v| {
+        hash = (hash.rotate_left(5) ^ v as u64).wrapping_mul(0x517c_c1b7_2722_0a95);
+    });
+    hash
 }
 
 fn csv_error_message(e: &csv::Error) -> String {
@@ -599,7 +608,7 @@ impl Columns {
 
     fn measurement(
         &self,
-        record: &[&[u8]],
+        record: &[&str],
         header: &[String],
         line: u64,
         path: &str,
@@ -612,8 +621,7 @@ impl Columns {
             let field = *record
                 .get(index)
                 .ok_or_else(|| field_error("missing value".into()))?;
-            let text = std::str::from_utf8(field.trim_ascii())
-                .map_err(|_| field_error("not valid UTF-8 text".into()))?;
+            let text = field.trim_ascii();
             if text.is_empty() {
                 return Err(field_error("empty value".into()));
             }
