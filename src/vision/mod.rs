@@ -2,7 +2,9 @@
 //! FileStorage YAML files (`camera`), marker rigs and their TOML tables (`rig`), the marker
 //! dictionaries' bit patterns (`dictionary`), 8-bit grey images (`image`; files are
 //! `crate::store::image_file`), ArUco detection (`detect`), the
-//! unbiased edge-line corner refinement (`corners`), rig poses by PnP (`pose`), the frame
+//! unbiased edge-line corner refinement (`corners`) on the blurred-step profile it shares
+//! with the corners' Cramér–Rao bound (`step_edge`, `corner_bound`), rig poses by PnP
+//! (`pose`), the frame
 //! pipeline of one camera that every consumer goes through (`pipeline`: size check, detection,
 //! poses, corner identities), the pure-Rust synthetic renderer (`render`) and the printable SVG
 //! of a planar rig (`svg`).
@@ -15,6 +17,7 @@
 //! is at (0.0, 0.0)); transforms are `a_from_b` (`crate::geometry::Pose`).
 
 pub mod camera;
+pub mod corner_bound;
 pub mod corners;
 pub mod detect;
 pub mod dictionary;
@@ -23,6 +26,7 @@ pub mod pipeline;
 pub mod pose;
 pub mod render;
 pub mod rig;
+pub mod step_edge;
 pub mod svg;
 pub mod tracking;
 pub mod uncertainty;

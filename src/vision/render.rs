@@ -14,7 +14,9 @@
 //! spans [i - 0.5, i + 0.5] x [j - 0.5, j + 0.5]. Elsewhere the image is a smooth textured
 //! background. Then a Gaussian blur (sigma px) of the radiance, exposure
 //! (grey = gain * 255 * radiance + offset), Gaussian noise (sigma grey levels, seeded) and
-//! rounding to 8 bits.
+//! rounding to 8 bits. The ray casting ([`render_radiance`]) and the rest
+//! ([`Radiance::expose`]) can also be run apart, to see one scene through several blurs and
+//! noises for the price of one ray casting.
 #![allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > 0.0)` is meant: it also rejects NaN.
 
 use nalgebra::{Point3, Vector3};
@@ -219,6 +221,20 @@ pub fn render(
     patterns: &MarkerPatterns,
     options: &RenderOptions,
 ) -> Result<GreyImage, VisionError> {
+    render_radiance(camera, scene, patterns, options).map(|r| r.expose(options))
+}
+
+/// The scene's radiance per pixel (reflectance 0..1, each pixel the mean of its sub-samples),
+/// before blur, exposure and noise: the expensive ray casting, done once when the same scene
+/// is to be seen through several blurs and noises ([`Radiance::expose`]; `render` is the two
+/// in a row). Uses `supersampling`, `seed` (the sub-samples' jitter and the background),
+/// `black`, `white`, `quiet_zone_cells` and `textured_background` of the options.
+pub fn render_radiance(
+    camera: &CameraModel,
+    scene: &[RigInScene],
+    patterns: &MarkerPatterns,
+    options: &RenderOptions,
+) -> Result<Radiance, VisionError> {
     camera.validate()?;
     let (w, h) = (camera.width_px as usize, camera.height_px as usize);
     let ss = options.supersampling.clamp(1, 16) as usize;
@@ -363,7 +379,7 @@ pub fn render(
                     if let Some(ray) = ray {
                         for &q in &active {
                             if let Some((val, t)) = quads[q].hit(&ray, white, black) {
-                                if best.map_or(true, |(_, bt)| t < bt) {
+                                if best.is_none_or(|(_, bt)| t < bt) {
                                     best = Some((val, t));
                                 }
                             }
@@ -381,14 +397,59 @@ pub fn render(
             radiance[y * w + x] = (sum / count as f64) as f32;
         }
     }
+    Ok(Radiance {
+        width_px: camera.width_px,
+        height_px: camera.height_px,
+        radiance,
+    })
+}
 
-    if options.blur_sigma_px > 0.0 {
-        gaussian_blur(&mut radiance, w, h, options.blur_sigma_px);
+/// A rendered scene before the optics' blur and the sensor: see [`render_radiance`].
+#[derive(Debug, Clone)]
+pub struct Radiance {
+    width_px: u32,
+    height_px: u32,
+    radiance: Vec<f32>,
+}
+
+impl Radiance {
+    /// This radiance through a Gaussian blur of `blur_sigma_px` (none for 0): exposing it with
+    /// a blur of 0 is exposing the unblurred one with that blur, for one blur of many noises.
+    pub fn blurred(&self, blur_sigma_px: f64) -> Radiance {
+        let mut out = self.clone();
+        if blur_sigma_px > 0.0 {
+            gaussian_blur(
+                &mut out.radiance,
+                self.width_px as usize,
+                self.height_px as usize,
+                blur_sigma_px,
+            );
+        }
+        out
     }
+
+    /// The grey image of this radiance: the Gaussian blur (`blur_sigma_px`), the exposure
+    /// (`gain`, `offset`), the noise (`noise_sigma` grey levels, drawn from `seed`) and the
+    /// rounding to 8 bits of `options` (its other fields are the ray casting's).
+    pub fn expose(&self, options: &RenderOptions) -> GreyImage {
+        let (w, h) = (self.width_px as usize, self.height_px as usize);
+        let mut blurred;
+        let radiance = if options.blur_sigma_px > 0.0 {
+            blurred = self.radiance.clone();
+            gaussian_blur(&mut blurred, w, h, options.blur_sigma_px);
+            &blurred
+        } else {
+            &self.radiance
+        };
+        expose(radiance, w, h, options)
+    }
+}
+
+fn expose(radiance: &[f32], w: usize, h: usize, options: &RenderOptions) -> GreyImage {
     let mut rng = SplitMix(options.seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ 0x5DEE_CE66);
-    let mut data = vec![0u8; w * h];
+    let mut image = GreyImage::filled(w as u32, h as u32, 0);
     let mut spare: Option<f64> = None;
-    for (d, r) in data.iter_mut().zip(&radiance) {
+    for (d, r) in image.data_mut().iter_mut().zip(radiance) {
         let n = if options.noise_sigma > 0.0 {
             match spare.take() {
                 Some(v) => v,
@@ -404,15 +465,27 @@ pub fn render(
         let g = options.gain * 255.0 * *r as f64 + options.offset + options.noise_sigma * n;
         *d = g.round().clamp(0.0, 255.0) as u8;
     }
-    GreyImage::new(camera.width_px, camera.height_px, data)
+    image
+}
+
+/// The blur kernel's weights before normalisation, exp(-i^2 / (2 sigma^2)) at the integer
+/// offsets i = -r..=r, r = ceil(3.5 sigma) px: the one definition of the renderer's blur
+/// (`corner_bound` computes the information in an edge from it).
+pub fn blur_kernel_weights(sigma_px: f64) -> impl Iterator<Item = f64> {
+    let r = (3.5 * sigma_px).ceil().max(0.0) as isize;
+    (-r..=r).map(move |i| {
+        if i == 0 {
+            1.0 // also for sigma 0 (no blur): the kernel is then this one weight
+        } else {
+            (-(i as f64).powi(2) / (2.0 * sigma_px * sigma_px)).exp()
+        }
+    })
 }
 
 /// Separable Gaussian blur in place, borders clamped.
 fn gaussian_blur(img: &mut [f32], w: usize, h: usize, sigma: f64) {
     let r = (3.5 * sigma).ceil() as isize;
-    let mut k: Vec<f32> = (-r..=r)
-        .map(|i| (-(i as f64).powi(2) / (2.0 * sigma * sigma)).exp() as f32)
-        .collect();
+    let mut k: Vec<f32> = blur_kernel_weights(sigma).map(|v| v as f32).collect();
     let s: f32 = k.iter().sum();
     k.iter_mut().for_each(|v| *v /= s);
     let mut tmp = vec![0f32; w * h];

@@ -6,6 +6,7 @@ mod broker;
 mod calibrate;
 mod cameras;
 mod cli;
+mod corner_bound;
 mod dashboard;
 mod fuzz_regressions;
 mod holdout;
