@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Whole-process wall times of identify and calibrate, the figures of the README's "Speed"
+# Whole-process wall times of identify and calibrate, the figures of the README's "How fast"
 # table: each command run RUNS times (default 11) after one warm-up, min / median / max in ms.
 #   scripts/time-commands.sh                 # target/release/cellwatch (built if missing)
 #   CELLWATCH=/path/to/cellwatch RUNS=21 scripts/time-commands.sh

@@ -205,7 +205,7 @@ impl Detector {
         out.dropped = 0;
         // A large frame is searched on its reduced copy; OpenCV's corners there are mapped
         // back (pixel u of the copy is centred on factor u + (factor - 1) / 2) and the edge fit
-        // works on the full frame. OpenCV's SUBPIX refinement would refine on the copy: it
+        // works on the full frame (from the copy's own fit). OpenCV's SUBPIX refinement would refine on the copy: it
         // always searches the full frame.
         let factor = match self.refinement {
             CornerRefinement::OpenCvSubpix => 1,
@@ -230,21 +230,30 @@ impl Detector {
                 if quad.len() != 4 || id < 0 {
                     continue;
                 }
-                let mut c = [[0.0; 2]; 4];
+                let mut found = [[0.0; 2]; 4];
                 for (j, p) in quad.iter().enumerate() {
-                    c[j] = [scale * p.x as f64 + offset, scale * p.y as f64 + offset];
+                    found[j] = [p.x as f64, p.y as f64];
                 }
+                let to_full =
+                    |c: [[f64; 2]; 4]| c.map(|[x, y]| [scale * x + offset, scale * y + offset]);
+                let c = to_full(found);
                 let (corners_px, refined) = match self.refinement {
                     CornerRefinement::None | CornerRefinement::OpenCvSubpix => (c, false),
                     CornerRefinement::EdgeLines => {
                         let refine = |c: &[[f64; 2]; 4]| {
                             refine_corners(image, c, kind.cells(), self.camera.as_ref())
                         };
-                        // From a reduced copy's corners (up to a copy's pixel off) the fit
-                        // is run again from its own lines: its windows then sit as they do
-                        // on corners found at full resolution.
-                        match refine(&c) {
-                            Some(r) if factor > 1 => refine(&r).map_or((r, true), |r| (r, true)),
+                        // A reduced copy's corners are up to a few full-frame pixels off,
+                        // more than the fit starts from at full resolution: they are refined
+                        // on the copy first (no camera model: its curvature over a copy's
+                        // marker is far below a pixel there), then on the full frame.
+                        let start = if factor > 1 {
+                            refine_corners(&self.reduced, &found, kind.cells(), None)
+                                .map_or(c, to_full)
+                        } else {
+                            c
+                        };
+                        match refine(&start).or_else(|| refine(&c)) {
                             Some(r) => (r, true),
                             None => (c, false),
                         }

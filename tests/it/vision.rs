@@ -240,11 +240,13 @@ fn a_12_mp_frame_searched_at_a_quarter_finds_the_same_markers_as_accurately() {
         };
         let matched = corner_errors(&camera, &rigs, pipeline.process(&img).unwrap(), &mut stats);
         let markers = &pipeline.detections().markers;
-        let refined = markers.iter().filter(|m| m.refined).count() - markers.len() + matched;
+        let refined = markers.iter().filter(|m| m.refined).count();
+        assert!(markers.len() >= matched);
         let rms_px = rms(&stats.errors);
         eprintln!(
-            "4608x2592, search {decimation:?} (factor {}): {matched} markers matched, {refined} refined, corner rms {rms_px:.4} px",
-            decimation.factor_for(4608)
+            "4608x2592, search {decimation:?} (factor {}): {} markers detected, {matched} matched, {refined} refined, corner rms {rms_px:.4} px",
+            decimation.factor_for(4608),
+            markers.len()
         );
         results.push((matched, refined, rms_px));
     }
