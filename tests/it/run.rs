@@ -95,13 +95,21 @@ fn run_reports_a_moved_component_once_and_a_hidden_one_not_at_all() {
             )
         })
         .collect();
+    // Each component's reference once, in whichever order their filters settle (which comes
+    // first depends on how quiet each one's views are), then the one move.
+    let mut established = got.get(..2).unwrap_or_default().to_vec();
+    established.sort();
     assert_eq!(
-        got,
+        established,
         vec![
             "reference_established:fixture-a",
-            "reference_established:pallet",
-            "moved:fixture-a"
+            "reference_established:pallet"
         ],
+        "{got:?}"
+    );
+    assert_eq!(
+        got.get(2..),
+        Some(&["moved:fixture-a".to_string()][..]),
         "{got:?}"
     );
     let moved = &events(&sub)[2];
