@@ -112,6 +112,22 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// camera_from_rig of the world grid (left), the cube (middle) and the 3-D board (right) of
+/// the corner tests, drawn from `rng`.
+fn three_rig_poses(rng: &mut ChaCha8Rng) -> [Pose; 3] {
+    let mut p_world = random_pose(rng, 1200.0, 25.0, 150.0);
+    p_world.translation.vector.x -= 250.0;
+    // Seen along a body diagonal: three faces at about 55 deg, none grazing.
+    let diag = exp_so3(&(Vector3::new(1.0, -1.0, 0.0).normalize() * (1.0f64 / 3f64.sqrt()).acos()));
+    let mut p_cube =
+        random_pose(rng, 900.0, 15.0, 50.0) * pose_from_parts(&diag, &Vector3::zeros());
+    p_cube.translation.vector.x += 150.0;
+    let mut p_b3 = random_pose(rng, 1000.0, 25.0, 50.0);
+    p_b3.translation.vector.x += 420.0;
+    p_b3.translation.vector.y += 80.0;
+    [p_world, p_cube, p_b3]
+}
+
 #[test]
 fn rendered_corners_are_accurate_and_unbiased() {
     let camera = camera_720p();
@@ -133,17 +149,7 @@ fn rendered_corners_are_accurate_and_unbiased() {
         radial: vec![],
     };
     for frame in 0..3 {
-        let mut p_world = random_pose(&mut rng, 1200.0, 25.0, 150.0);
-        p_world.translation.vector.x -= 250.0;
-        // Seen along a body diagonal: three faces at about 55 deg, none grazing.
-        let diag =
-            exp_so3(&(Vector3::new(1.0, -1.0, 0.0).normalize() * (1.0f64 / 3f64.sqrt()).acos()));
-        let mut p_cube =
-            random_pose(&mut rng, 900.0, 15.0, 50.0) * pose_from_parts(&diag, &Vector3::zeros());
-        p_cube.translation.vector.x += 150.0;
-        let mut p_b3 = random_pose(&mut rng, 1000.0, 25.0, 50.0);
-        p_b3.translation.vector.x += 420.0;
-        p_b3.translation.vector.y += 80.0;
+        let [p_world, p_cube, p_b3] = three_rig_poses(&mut rng);
         let rigs = vec![
             (world.clone(), p_world),
             (cube.clone(), p_cube),
@@ -213,15 +219,7 @@ fn a_12_mp_frame_searched_at_a_quarter_finds_the_same_markers_as_accurately() {
     let board3d = Rig::gridboard_3d("board3d", dict(), 20).unwrap();
     let all = [world.clone(), cube.clone(), board3d.clone()];
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let mut p_world = random_pose(&mut rng, 1200.0, 25.0, 150.0);
-    p_world.translation.vector.x -= 250.0;
-    let diag = exp_so3(&(Vector3::new(1.0, -1.0, 0.0).normalize() * (1.0f64 / 3f64.sqrt()).acos()));
-    let mut p_cube =
-        random_pose(&mut rng, 900.0, 15.0, 50.0) * pose_from_parts(&diag, &Vector3::zeros());
-    p_cube.translation.vector.x += 150.0;
-    let mut p_b3 = random_pose(&mut rng, 1000.0, 25.0, 50.0);
-    p_b3.translation.vector.x += 420.0;
-    p_b3.translation.vector.y += 80.0;
+    let [p_world, p_cube, p_b3] = three_rig_poses(&mut rng);
     let rigs = vec![(world, p_world), (cube, p_cube), (board3d, p_b3)];
     let options = RenderOptions {
         supersampling: 2,
