@@ -22,7 +22,7 @@ use crate::geometry::{mean_rotation, pose_from_parts, rotation_angle_deg, rotati
 use crate::robot::RobotModel;
 use crate::solve::bundle::{
     self, BundleOptions, BundleResult, BundleState, CornerObservation, CornerRig, ImageObservation,
-    Projection,
+    IntrinsicsPrior, Projection,
 };
 use crate::solve::holdout::{self, HeldOut, HoldOutError, HoldOutOptions};
 use crate::solve::rigid::{self, RigidOptions};
@@ -60,6 +60,10 @@ pub struct CalibrateOptions {
     pub max_joint_disagreement_deg: f64,
     pub joint_disagreement_factor: f64,
     pub bundle: BundleOptions,
+    /// Refine each camera's intrinsics in the adjustment (default off), its camera file as
+    /// the prior with [`intrinsics_prior_std`]: a second adjustment from the first one's
+    /// result, whose reprojection rms gives the corners' weight against the priors.
+    pub refine_intrinsics: bool,
     /// The held-out check after the adjustment (default 5 folds over the poses; 0 folds turns
     /// it off): each fold's poses are left out, the adjustment is repeated on the others (same
     /// options, started from the full adjustment's estimate), and the tool position it predicts
@@ -78,6 +82,7 @@ impl Default for CalibrateOptions {
             max_joint_disagreement_deg: 2.0,
             joint_disagreement_factor: 4.0,
             bundle: BundleOptions::default(),
+            refine_intrinsics: false,
             held_out: HoldOutOptions::default(),
         }
     }
@@ -139,6 +144,24 @@ pub struct CameraResult {
     pub images: usize,
     /// b_from_0 from this camera's images alone (rigid model on its per-image poses).
     pub base_alone: Option<Pose>,
+    /// With `refine_intrinsics`: the camera as refined, and each intrinsic's std
+    /// ([`INTRINSIC_NAMES`] order).
+    pub refined: Option<(CameraModel, Vec<f64>)>,
+}
+
+/// The intrinsics `--refine-intrinsics` refines: the focal lengths (px). A refocus, a
+/// zoom ring touched or the lens warming moves them, and a session determines them well (about
+/// 0.03 % on the rendered cell). The principal point and the distortion stay as the camera
+/// file has them: one rig seen at one distance tells them poorly, and freeing them too moved
+/// the base 0.16 mm on a rendered session whose file was right (against 0.07 mm with the focal
+/// lengths alone, 0.06 mm fixed).
+pub const INTRINSIC_NAMES: [&str; 2] = ["fx", "fy"];
+
+/// The priors' standard deviations of a camera file's focal lengths ([`INTRINSIC_NAMES`]
+/// order): 2 % each, loose against what a calibration from images gives (about 0.1 %), so the
+/// session's own corners decide.
+pub fn intrinsics_prior_std(camera: &CameraModel) -> Vec<f64> {
+    vec![0.02 * camera.fx_px, 0.02 * camera.fy_px]
 }
 
 /// One accepted image: its b_from_e measured from per-image rig poses, for reports.
@@ -167,9 +190,36 @@ pub struct Calibration {
 
 struct CameraProjection(CameraModel);
 
+/// A camera model as the adjustment's projection (its intrinsics in [`INTRINSIC_NAMES`] order).
+pub fn camera_projection(camera: CameraModel) -> impl Projection {
+    CameraProjection(camera)
+}
+
 impl Projection for CameraProjection {
     fn project(&self, p: &Vector3<f64>) -> Option<Vector2<f64>> {
         self.0.project(p).map(|q| Vector2::new(q.x, q.y))
+    }
+
+    fn intrinsics(&self) -> Vec<f64> {
+        vec![self.0.fx_px, self.0.fy_px]
+    }
+
+    fn with_intrinsics(&self, values: &[f64]) -> Option<Self> {
+        let [fx, fy] = *values else {
+            return None;
+        };
+        let c = &self.0;
+        CameraModel::new(
+            c.width_px,
+            c.height_px,
+            fx,
+            fy,
+            c.cx_px,
+            c.cy_px,
+            c.distortion,
+        )
+        .ok()
+        .map(CameraProjection)
     }
 }
 
@@ -454,6 +504,7 @@ fn solve_jointly(
             std_rotation_deg: [0.0; 3],
             images: mine.len(),
             base_alone,
+            refined: None,
         });
     }
 
@@ -477,17 +528,45 @@ fn solve_jointly(
         world_from_base: initial.world_from_base(),
         flange_from_tool: initial.flange_from_tool(),
     };
-    let result = bundle::adjust(&images, &projections, &start, &options.bundle)
-        .map_err(|e| CalibrateError::Adjustment(e.to_string()))?;
+    let adjustment_error = |e: bundle::BundleError| CalibrateError::Adjustment(e.to_string());
+    let mut result =
+        bundle::adjust(&images, &projections, &start, &options.bundle).map_err(adjustment_error)?;
+    let mut bundle_options = options.bundle.clone();
+    if options.refine_intrinsics {
+        // rms_px is of each corner's 2-D residual: one axis has 1/sqrt(2) of it.
+        bundle_options.intrinsics = Some(IntrinsicsPrior {
+            std: setup
+                .cameras
+                .iter()
+                .map(|c| intrinsics_prior_std(&c.model))
+                .collect(),
+            corner_std_px: (result.rms_px / std::f64::consts::SQRT_2).max(1e-3),
+        });
+        result = bundle::adjust(&images, &projections, &result.state, &bundle_options)
+            .map_err(adjustment_error)?;
+    }
     for (k, c) in camera_results.iter_mut().enumerate() {
         c.camera_from_world = result.state.camera_from_world[k];
         c.std_translation_mm = result.camera_std[k].0;
         c.std_rotation_deg = result.camera_std[k].1;
+        if let (Some(values), Some(std)) = (result.intrinsics.get(k), result.intrinsics_std.get(k))
+        {
+            let refined = projections[k]
+                .with_intrinsics(values)
+                .ok_or_else(|| {
+                    CalibrateError::Adjustment(format!(
+                        "camera {}: the refined intrinsics {values:?} make no camera",
+                        c.name
+                    ))
+                })?
+                .0;
+            c.refined = Some((refined, std.clone()));
+        }
     }
     let mut solution = bundle::solution(&result, &observations, setup.cameras.len());
     let held_out = holdout::k_fold(&observations, &options.held_out, |train| {
         let fold_images: Vec<ImageObservation> = train.iter().map(|&i| images[i].clone()).collect();
-        bundle::adjust(&fold_images, &projections, &result.state, &options.bundle).map(|r| {
+        bundle::adjust(&fold_images, &projections, &result.state, &bundle_options).map(|r| {
             bundle::solution(
                 &r,
                 &holdout::subset(&observations, train),

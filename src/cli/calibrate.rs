@@ -29,6 +29,10 @@ pub struct CalibrateArgs {
     /// null.
     #[arg(long)]
     pub no_held_out: bool,
+    /// Refine each camera's focal lengths in the adjustment, its camera file as the prior; the
+    /// refined values are printed, the file is not changed.
+    #[arg(long)]
+    pub refine_intrinsics: bool,
 }
 
 /// The calibration as text or JSON. It is printed even when the report cannot be written
@@ -40,6 +44,7 @@ pub fn run(args: &CalibrateArgs, progress: &Progress) -> Result<Outcome, CliErro
     if args.no_held_out {
         options.held_out.folds = 0;
     }
+    options.refine_intrinsics = args.refine_intrinsics;
     let result = calibrate_session(&session, &options, &mut |done, _| bar.set(done)).map_err(
         |e| match e {
             CalibrateJobError::Calibrate(e) => CliError::Calibrate(e),
@@ -109,6 +114,11 @@ pub fn run(args: &CalibrateArgs, progress: &Progress) -> Result<Outcome, CliErro
                 cam.name, p.x, p.y, p.z, cam.images
             ));
         }
+        for (cam, file) in result.cameras.iter().zip(&setup_of(&session).cameras) {
+            if let Some(line) = refined_intrinsics_text(cam, &file.model) {
+                t.push_str(&line);
+            }
+        }
         t
     };
     if !result.solution.converged() {
@@ -147,4 +157,31 @@ fn truth_comparison(dir: &std::path::Path, c: &Calibration) -> Option<String> {
         base_deg,
         (s.tool_translation_mm - t).norm()
     ))
+}
+
+/// A camera's refined intrinsics against its camera file's, with their std.
+fn refined_intrinsics_text(
+    cam: &crate::calibrate::CameraResult,
+    file: &crate::vision::CameraModel,
+) -> Option<String> {
+    use crate::solve::bundle::Projection as _;
+    let (refined, std) = cam.refined.as_ref()?;
+    let values =
+        |c: &crate::vision::CameraModel| crate::calibrate::camera_projection(*c).intrinsics();
+    let (before, after) = (values(file), values(refined));
+    let mut line = format!(
+        "camera {}: intrinsics refined (camera file -> refined +- std):",
+        cam.name
+    );
+    for (i, name) in crate::calibrate::INTRINSIC_NAMES.iter().enumerate() {
+        line.push_str(&format!(
+            "{} {name} {:.3} -> {:.3} +- {:.3} px",
+            if i == 0 { "" } else { "," },
+            before[i],
+            after[i],
+            std[i],
+        ));
+    }
+    line.push('\n');
+    Some(line)
 }

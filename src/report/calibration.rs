@@ -45,6 +45,35 @@ pub struct CameraJson {
     pub images: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub base_from_this_camera_alone: Option<PoseJson>,
+    /// With `--refine-intrinsics`: the refined focal lengths and their std (`fx_px`, `fy_px`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refined_intrinsics: Option<RefinedIntrinsicsJson>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RefinedIntrinsicsJson {
+    pub values: serde_json::Map<String, serde_json::Value>,
+    pub std: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The JSON keys of the refined intrinsics, in [`crate::calibrate::INTRINSIC_NAMES`] order.
+const INTRINSIC_KEYS: [&str; 2] = ["fx_px", "fy_px"];
+
+fn refined_intrinsics_json(cam: &crate::calibrate::CameraResult) -> Option<RefinedIntrinsicsJson> {
+    use crate::solve::bundle::Projection as _;
+    let (model, std) = cam.refined.as_ref()?;
+    let values = crate::calibrate::camera_projection(*model).intrinsics();
+    let keyed = |v: &[f64]| {
+        INTRINSIC_KEYS
+            .iter()
+            .zip(v)
+            .map(|(k, x)| (k.to_string(), serde_json::json!(x)))
+            .collect()
+    };
+    Some(RefinedIntrinsicsJson {
+        values: keyed(&values),
+        std: keyed(std),
+    })
 }
 
 /// The rigid solution from the per-image rig poses the adjustment started from.
@@ -83,6 +112,7 @@ pub fn calibration_json(c: &Calibration, advice: Option<&Advice>) -> Calibration
                 std_rotation_deg: cam.std_rotation_deg,
                 images: cam.images,
                 base_from_this_camera_alone: cam.base_alone.as_ref().map(PoseJson::new),
+                refined_intrinsics: refined_intrinsics_json(cam),
             })
             .collect(),
         suggested_poses: advice.map(crate::calibrate::advice::suggested_poses_json),

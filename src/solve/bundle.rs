@@ -42,6 +42,34 @@ pub trait Projection {
         }
         Some(jac)
     }
+
+    /// The intrinsics an adjustment may refine ([`BundleOptions::intrinsics`]), in the order
+    /// [`Projection::with_intrinsics`] takes them. Empty, the default: the projection is fixed.
+    fn intrinsics(&self) -> Vec<f64> {
+        Vec::new()
+    }
+
+    /// This projection with its intrinsics set to `values`; `None` where they make no camera
+    /// (a focal length not positive), or for a fixed projection.
+    fn with_intrinsics(&self, _values: &[f64]) -> Option<Self>
+    where
+        Self: Sized,
+    {
+        None
+    }
+}
+
+/// The cameras' intrinsics refined in the adjustment, each held near its start value (the
+/// camera file) by a prior: one residual row per intrinsic, `corner_std_px * (value - start) /
+/// std`, so that a prior standard deviation weighs against the corners as a measurement of that
+/// accuracy would.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IntrinsicsPrior {
+    /// Per camera, the prior standard deviation of each of its intrinsics (the projection's
+    /// order and units), each positive.
+    pub std: Vec<Vec<f64>>,
+    /// The standard deviation of one corner's detection, px (one axis).
+    pub corner_std_px: f64,
 }
 
 /// Why the adjustment cannot run.
@@ -60,6 +88,8 @@ pub enum BundleError {
         camera: usize,
         cameras: usize,
     },
+    #[error("camera {camera}: {message}")]
+    Intrinsics { camera: usize, message: String },
     #[error("corner {corner} of marker {marker_id} of the {rig} rig in image {image} (pose {stop}) falls behind camera {camera} at the start: the initial base, tool or camera is too far off")]
     BehindCamera {
         image: usize,
@@ -130,6 +160,9 @@ pub struct BundleOptions {
     pub loss: RobustLoss,
     /// Iteration limit, convergence thresholds and damping (defaults: [`LmOptions`]'s).
     pub lm: LmOptions,
+    /// Refine the cameras' intrinsics too, with these priors (default `None`: the projections
+    /// are fixed).
+    pub intrinsics: Option<IntrinsicsPrior>,
 }
 
 impl Default for BundleOptions {
@@ -137,6 +170,7 @@ impl Default for BundleOptions {
         BundleOptions {
             loss: RobustLoss::Huber { scale_mm: 1.0 },
             lm: LmOptions::default(),
+            intrinsics: None,
         }
     }
 }
@@ -160,6 +194,10 @@ pub struct BundleResult {
     pub base_tool_covariance: Covariance,
     /// Standard deviations of each camera's camera_from_world: translation mm, rotation deg.
     pub camera_std: Vec<([f64; 3], [f64; 3])>,
+    /// Each camera's refined intrinsics and their standard deviations (the projection's order
+    /// and units); empty without [`BundleOptions::intrinsics`].
+    pub intrinsics: Vec<Vec<f64>>,
+    pub intrinsics_std: Vec<Vec<f64>>,
 }
 
 pub const BASE_TOOL_NAMES: [&str; 12] = [
@@ -176,6 +214,8 @@ struct Estimate {
     camera_from_world: Vec<SplitPose>,
     world_from_base: SplitPose,
     flange_from_tool: SplitPose,
+    /// Each camera's intrinsics when they are refined (else empty).
+    intrinsics: Vec<Vec<f64>>,
 }
 
 impl Estimate {
@@ -188,6 +228,7 @@ impl Estimate {
                 .collect(),
             world_from_base: SplitPose::from_pose(&s.world_from_base),
             flange_from_tool: SplitPose::from_pose(&s.flange_from_tool),
+            intrinsics: Vec::new(),
         }
     }
 
@@ -203,8 +244,20 @@ impl Estimate {
         }
     }
 
-    /// Step layout: base (t, r), tool (t, r), then per camera (t, r).
+    /// Step layout: base (t, r), tool (t, r), per camera (t, r), then each refined camera's
+    /// intrinsics.
     fn plus(&self, step: &DVector<f64>) -> Estimate {
+        let mut at = 12 + 6 * self.camera_from_world.len();
+        let intrinsics = self
+            .intrinsics
+            .iter()
+            .map(|values| {
+                let moved = values.iter().enumerate().map(|(i, v)| v + step[at + i]);
+                let moved = moved.collect();
+                at += values.len();
+                moved
+            })
+            .collect();
         let v = |i: usize| Vector3::new(step[i], step[i + 1], step[i + 2]);
         let moved = |p: &SplitPose, at: usize| SplitPose {
             rotation: p.rotation * exp_so3(&v(at + 3)),
@@ -219,6 +272,7 @@ impl Estimate {
                 .enumerate()
                 .map(|(k, p)| moved(p, 12 + 6 * k))
                 .collect(),
+            intrinsics,
         }
     }
 }
@@ -243,6 +297,20 @@ struct Problem<'a, P: Projection> {
     projections: &'a [P],
     base_from_flange: Vec<SplitPose>,
     loss: RobustLoss,
+    /// With refined intrinsics: their priors and each camera's start values.
+    prior: Option<Prior<'a>>,
+}
+
+struct Prior<'a> {
+    options: &'a IntrinsicsPrior,
+    /// Each camera's intrinsics as given (the priors' means).
+    start: Vec<Vec<f64>>,
+}
+
+/// Rows of the residual a camera's prior takes: one per intrinsic, made even, since the loss
+/// weighs residuals in pairs (a corner's u and v).
+fn prior_rows(intrinsics: usize) -> usize {
+    intrinsics.div_ceil(2) * 2
 }
 
 impl<'a, P: Projection> Problem<'a, P> {
@@ -257,7 +325,108 @@ impl<'a, P: Projection> Problem<'a, P> {
                 .map(|i| SplitPose::from_pose(&i.base_from_flange))
                 .collect(),
             loss,
+            prior: None,
         }
+    }
+
+    /// The problem with each camera's intrinsics refined under `prior` (`None`: fixed).
+    fn with_prior(mut self, prior: Option<&'a IntrinsicsPrior>) -> Result<Self, BundleError> {
+        let Some(options) = prior else {
+            return Ok(self);
+        };
+        let bad = |camera: usize, message: String| BundleError::Intrinsics { camera, message };
+        if options.std.len() != self.projections.len() {
+            return Err(bad(
+                self.projections.len().saturating_sub(1),
+                format!(
+                    "{} camera(s) but priors for {}",
+                    self.projections.len(),
+                    options.std.len()
+                ),
+            ));
+        }
+        if !(options.corner_std_px.is_finite() && options.corner_std_px > 0.0) {
+            return Err(bad(
+                0,
+                format!(
+                    "corner std {} px: it must be positive",
+                    options.corner_std_px
+                ),
+            ));
+        }
+        let mut start = Vec::with_capacity(self.projections.len());
+        for (k, (projection, std)) in self.projections.iter().zip(&options.std).enumerate() {
+            let values = projection.intrinsics();
+            if values.is_empty() {
+                return Err(bad(k, "its projection has no intrinsics to refine".into()));
+            }
+            if std.len() != values.len() || std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+                return Err(bad(
+                    k,
+                    format!(
+                        "{} intrinsics need as many positive prior std, got {:?}",
+                        values.len(),
+                        std
+                    ),
+                ));
+            }
+            start.push(values);
+        }
+        self.prior = Some(Prior { options, start });
+        Ok(self)
+    }
+
+    /// The first step index of camera k's intrinsics.
+    fn intrinsics_offset(&self, camera: usize) -> usize {
+        let before: usize = self
+            .prior
+            .as_ref()
+            .map_or(0, |p| p.start[..camera].iter().map(Vec::len).sum());
+        12 + 6 * self.projections.len() + before
+    }
+
+    /// The cameras at `e`'s intrinsics when they are refined; `None`: the given projections.
+    fn projections_at(&self, e: &Estimate) -> Result<Option<Vec<P>>, BundleError> {
+        if self.prior.is_none() {
+            return Ok(None);
+        }
+        self.projections
+            .iter()
+            .zip(&e.intrinsics)
+            .enumerate()
+            .map(|(k, (p, values))| {
+                p.with_intrinsics(values)
+                    .ok_or_else(|| BundleError::Intrinsics {
+                        camera: k,
+                        message: format!("the intrinsics {values:?} make no camera"),
+                    })
+            })
+            .collect::<Result<Vec<P>, _>>()
+            .map(Some)
+    }
+
+    /// Per camera and intrinsic, the cameras with that intrinsic moved by +h and -h, and h:
+    /// the pixels' derivatives by central differences.
+    fn stepped_projections(&self, e: &Estimate) -> Result<Vec<Vec<(P, P, f64)>>, BundleError> {
+        let bad = |camera: usize| BundleError::Intrinsics {
+            camera,
+            message: "a step of its intrinsics makes no camera".into(),
+        };
+        let mut out = Vec::with_capacity(self.projections.len());
+        for (k, (p, values)) in self.projections.iter().zip(&e.intrinsics).enumerate() {
+            let mut steps = Vec::with_capacity(values.len());
+            for i in 0..values.len() {
+                let h = 1e-6 * (1.0 + values[i].abs());
+                let mut moved = values.clone();
+                moved[i] = values[i] + h;
+                let plus = p.with_intrinsics(&moved).ok_or_else(|| bad(k))?;
+                moved[i] = values[i] - h;
+                let minus = p.with_intrinsics(&moved).ok_or_else(|| bad(k))?;
+                steps.push((plus, minus, h));
+            }
+            out.push(steps);
+        }
+        Ok(out)
     }
 
     fn corner_count(&self) -> usize {
@@ -294,10 +463,12 @@ impl<'a, P: Projection> Problem<'a, P> {
 
     /// Model pixel of every corner, image by image (for the statistics).
     fn model_pixels(&self, e: &Estimate) -> Result<Vec<Vec<Vector2<f64>>>, BundleError> {
+        let owned = self.projections_at(e)?;
+        let projections: &[P] = owned.as_deref().unwrap_or(self.projections);
         (0..self.images.len())
             .map(|i| {
                 let chain = self.chain(e, i);
-                let projection = &self.projections[self.images[i].camera];
+                let projection = &projections[self.images[i].camera];
                 self.images[i]
                     .corners
                     .iter()
@@ -321,11 +492,19 @@ impl<P: Projection> lm::Problem for Problem<'_, P> {
     type Error = BundleError;
 
     fn parameter_count(&self) -> usize {
-        12 + 6 * self.projections.len()
+        let intrinsics: usize = self
+            .prior
+            .as_ref()
+            .map_or(0, |p| p.start.iter().map(Vec::len).sum());
+        12 + 6 * self.projections.len() + intrinsics
     }
 
     fn residual_count(&self) -> usize {
-        2 * self.corner_count()
+        let priors: usize = self
+            .prior
+            .as_ref()
+            .map_or(0, |p| p.start.iter().map(|v| prior_rows(v.len())).sum());
+        2 * self.corner_count() + priors
     }
 
     fn block_rows(&self) -> usize {
@@ -345,10 +524,16 @@ impl<P: Projection> lm::Problem for Problem<'_, P> {
         if let Some(j) = jac.as_deref_mut() {
             j.fill(0.0);
         }
+        let owned = self.projections_at(e)?;
+        let projections: &[P] = owned.as_deref().unwrap_or(self.projections);
+        let stepped = match (&jac, &self.prior) {
+            (Some(_), Some(_)) => Some(self.stepped_projections(e)?),
+            _ => None,
+        };
         let mut row = 0;
         for (i, image) in self.images.iter().enumerate() {
             let chain = self.chain(e, i);
-            let projection = &self.projections[image.camera];
+            let projection = &projections[image.camera];
             let cam = 12 + 6 * image.camera;
             for c in &image.corners {
                 let p = c.rig_point_mm;
@@ -382,8 +567,34 @@ impl<P: Projection> lm::Problem for Problem<'_, P> {
                     j.view_mut((row, cam), (2, 3)).copy_from(&jp);
                     j.view_mut((row, cam + 3), (2, 3))
                         .copy_from(&(-jp * chain.camera_from_world.rotation * skew(&in_world)));
+                    if let Some(stepped) = &stepped {
+                        let at = self.intrinsics_offset(image.camera);
+                        for (k, (plus, minus, h)) in stepped[image.camera].iter().enumerate() {
+                            let a = plus.project(&in_camera).ok_or_else(|| self.behind(i, c))?;
+                            let b = minus.project(&in_camera).ok_or_else(|| self.behind(i, c))?;
+                            j.view_mut((row, at + k), (2, 1))
+                                .copy_from(&((a - b) / (2.0 * h)));
+                        }
+                    }
                 }
                 row += 2;
+            }
+        }
+        if let Some(prior) = &self.prior {
+            for (k, start) in prior.start.iter().enumerate() {
+                let at = self.intrinsics_offset(k);
+                let rows = prior_rows(start.len());
+                for r in 0..rows {
+                    res[row + r] = 0.0;
+                }
+                for (i, (value, mean)) in e.intrinsics[k].iter().zip(start).enumerate() {
+                    let weight = prior.options.corner_std_px / prior.options.std[k][i];
+                    res[row + i] = weight * (value - mean);
+                    if let Some(j) = jac.as_deref_mut() {
+                        j[(row + i, at + i)] = weight;
+                    }
+                }
+                row += rows;
             }
         }
         Ok(())
@@ -436,9 +647,14 @@ pub fn adjust<P: Projection>(
 ) -> Result<BundleResult, BundleError> {
     use lm::Problem as _;
     check_input(images, projections, start)?;
-    let problem = Problem::new(images, projections, options.loss);
+    let problem =
+        Problem::new(images, projections, options.loss).with_prior(options.intrinsics.as_ref())?;
     let (n, m) = (problem.parameter_count(), problem.residual_count());
-    let outcome = lm::minimise(&problem, Estimate::from_state(start), &options.lm)?;
+    let mut first = Estimate::from_state(start);
+    if let Some(prior) = &problem.prior {
+        first.intrinsics = prior.start.clone();
+    }
+    let outcome = lm::minimise(&problem, first, &options.lm)?;
     let estimate = outcome.state;
 
     // Statistics at the solution.
@@ -507,6 +723,17 @@ pub fn adjust<P: Projection>(
             )
         })
         .collect();
+    let intrinsics_std = estimate
+        .intrinsics
+        .iter()
+        .enumerate()
+        .map(|(k, values)| {
+            let at = problem.intrinsics_offset(k);
+            (0..values.len())
+                .map(|i| full_covariance[(at + i, at + i)].max(0.0).sqrt())
+                .collect()
+        })
+        .collect();
 
     let rms = |(s, n): (f64, usize)| if n > 0 { (s / n as f64).sqrt() } else { 0.0 };
     let (mut all, mut world, mut tool) = ((0.0, 0usize), (0.0, 0usize), (0.0, 0usize));
@@ -543,6 +770,8 @@ pub fn adjust<P: Projection>(
         image_tool_mean_residual_px,
         base_tool_covariance: covariance,
         camera_std,
+        intrinsics: estimate.intrinsics.clone(),
+        intrinsics_std,
     })
 }
 
@@ -743,10 +972,26 @@ pub fn residual_and_jacobian<P: Projection>(
     state: &BundleState,
     step: Option<&DVector<f64>>,
 ) -> Result<(DVector<f64>, DMatrix<f64>), BundleError> {
+    residual_and_jacobian_refining(images, projections, state, None, step)
+}
+
+/// [`residual_and_jacobian`] with the cameras' intrinsics refined under `prior` (at their
+/// given values, then moved by `step`'s last entries).
+#[doc(hidden)]
+pub fn residual_and_jacobian_refining<P: Projection>(
+    images: &[ImageObservation],
+    projections: &[P],
+    state: &BundleState,
+    prior: Option<&IntrinsicsPrior>,
+    step: Option<&DVector<f64>>,
+) -> Result<(DVector<f64>, DMatrix<f64>), BundleError> {
     use lm::Problem as _;
     check_input(images, projections, state)?;
-    let problem = Problem::new(images, projections, RobustLoss::None);
+    let problem = Problem::new(images, projections, RobustLoss::None).with_prior(prior)?;
     let mut estimate = Estimate::from_state(state);
+    if let Some(p) = &problem.prior {
+        estimate.intrinsics = p.start.clone();
+    }
     if let Some(s) = step {
         estimate = estimate.plus(s);
     }

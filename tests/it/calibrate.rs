@@ -15,6 +15,26 @@ impl Projection for Cam {
     fn project(&self, p: &Vector3<f64>) -> Option<Vector2<f64>> {
         self.0.project(p).map(|q| Vector2::new(q.x, q.y))
     }
+
+    /// The focal lengths and the principal point, for the refined adjustment's derivatives.
+    fn intrinsics(&self) -> Vec<f64> {
+        vec![self.0.fx_px, self.0.fy_px, self.0.cx_px, self.0.cy_px]
+    }
+
+    fn with_intrinsics(&self, v: &[f64]) -> Option<Self> {
+        let c = &self.0;
+        CameraModel::new(
+            c.width_px,
+            c.height_px,
+            v[0],
+            v[1],
+            v[2],
+            v[3],
+            c.distortion,
+        )
+        .ok()
+        .map(Cam)
+    }
 }
 
 /// Exact corner observations of a virtual cell along a path.
@@ -130,20 +150,34 @@ fn joint_adjustment_jacobian_matches_central_differences() {
         world_from_base: perturbed(&t.world_from_base, 10.0, 0.02),
         flange_from_tool: perturbed(&t.flange_from_tool, 3.0, 0.03),
     };
-    let (_, jac) = bundle::residual_and_jacobian(&images, &projections, &state, None).unwrap();
-    let h = 1e-6;
-    for k in 0..jac.ncols() {
-        let mut step = DVector::zeros(jac.ncols());
-        step[k] = h;
-        let (plus, _) =
-            bundle::residual_and_jacobian(&images, &projections, &state, Some(&step)).unwrap();
-        step[k] = -h;
-        let (minus, _) =
-            bundle::residual_and_jacobian(&images, &projections, &state, Some(&step)).unwrap();
-        let numeric = (plus - minus) / (2.0 * h);
-        let rel = (&numeric - jac.column(k)).norm() / jac.column(k).norm().max(1e-12);
-        // The projection's own derivative is a central difference, so 1e-6 is the bar here too.
-        assert!(rel < 1e-6, "column {k}: relative difference {rel:e}");
+    // Fixed cameras, then with their intrinsics refined (those columns and the priors' rows).
+    let prior = bundle::IntrinsicsPrior {
+        std: vec![vec![9.0, 9.0, 12.0, 7.0]; projections.len()],
+        corner_std_px: 0.03,
+    };
+    for prior in [None, Some(&prior)] {
+        let at = |step: Option<&DVector<f64>>| {
+            bundle::residual_and_jacobian_refining(&images, &projections, &state, prior, step)
+                .unwrap()
+        };
+        let (_, jac) = at(None);
+        let h = 1e-6;
+        for k in 0..jac.ncols() {
+            let mut step = DVector::zeros(jac.ncols());
+            step[k] = h;
+            let (plus, _) = at(Some(&step));
+            step[k] = -h;
+            let (minus, _) = at(Some(&step));
+            let numeric = (plus - minus) / (2.0 * h);
+            let rel = (&numeric - jac.column(k)).norm() / jac.column(k).norm().max(1e-12);
+            // The projection's own derivative is a central difference, so 1e-6 is the bar
+            // here too.
+            assert!(
+                rel < 1e-6,
+                "column {k} (refined: {}): relative difference {rel:e}",
+                prior.is_some()
+            );
+        }
     }
 }
 
@@ -532,5 +566,80 @@ fn calibrate_rejects_an_image_whose_joints_belong_to_another_stop() {
         "base {:.3} mm, tool {:.3} mm",
         e.base_mm,
         e.tool_mm
+    );
+}
+
+/// `calibrate --refine-intrinsics` on a rendered session: with the camera file's focal lengths
+/// 1 % off, the fixed adjustment puts the base millimetres off and the refined one recovers
+/// both the focal length and the base; with a right file, refining costs the base little.
+#[test]
+fn refining_the_focal_lengths_recovers_a_camera_file_one_percent_off() {
+    let cell = VirtualCell::new(RobotModel::preset("ur3").unwrap(), 1, 1280, 720);
+    let dir = render_session("refine_intrinsics", &cell, 40, 2, 1);
+    let true_fx = cell.cameras[0].model.fx_px;
+    let right = Session::read(&dir).unwrap();
+    let mut wrong = right.clone();
+    for c in &mut wrong.cameras {
+        c.model.fx_px *= 1.01;
+        c.model.fy_px *= 1.01;
+    }
+    let mut options = CalibrateOptions::default();
+    options.held_out.folds = 0;
+    let refining = CalibrateOptions {
+        refine_intrinsics: true,
+        ..options.clone()
+    };
+    let run = |session: &Session, options: &CalibrateOptions| {
+        let c = calibrate_session(session, options, &mut |_, _| {}).unwrap();
+        assert!(c.solution.converged(), "{:?}", c.solution.termination);
+        let fx = c.cameras[0]
+            .refined
+            .as_ref()
+            .map(|(m, std)| (m.fx_px, std[0]));
+        (
+            errors(&c, &cell),
+            fx,
+            c.solution.parameter("x0").unwrap().std.unwrap(),
+        )
+    };
+    let (fixed_right, _, _) = run(&right, &options);
+    let (fixed_wrong, _, _) = run(&wrong, &options);
+    let (refined_right, fx_right, x0_std) = run(&right, &refining);
+    let (refined_wrong, fx_wrong, _) = run(&wrong, &refining);
+    let (fx_right, fx_right_std) = fx_right.expect("refined");
+    let (fx_wrong, fx_wrong_std) = fx_wrong.expect("refined");
+    eprintln!(
+        "camera file | fixed: base error | refined: base error | refined fx (true {true_fx:.1} px)"
+    );
+    eprintln!(
+        "right       | {:.3} mm {:.4} deg | {:.3} mm {:.4} deg | {fx_right:.3} +- {fx_right_std:.3} px",
+        fixed_right.base_mm, fixed_right.base_deg, refined_right.base_mm, refined_right.base_deg
+    );
+    eprintln!(
+        "fx 1 % off  | {:.3} mm {:.4} deg | {:.3} mm {:.4} deg | {fx_wrong:.3} +- {fx_wrong_std:.3} px",
+        fixed_wrong.base_mm, fixed_wrong.base_deg, refined_wrong.base_mm, refined_wrong.base_deg
+    );
+    assert!(
+        fixed_wrong.base_mm > 5.0 * refined_wrong.base_mm,
+        "a 1 % focal error should cost the fixed adjustment far more than the refined one"
+    );
+    assert!(
+        refined_wrong.base_mm <= 0.3,
+        "{:.3} mm",
+        refined_wrong.base_mm
+    );
+    for (fx, std) in [(fx_right, fx_right_std), (fx_wrong, fx_wrong_std)] {
+        assert!(
+            (fx - true_fx).abs() <= 3.0 * std && std < 0.001 * true_fx,
+            "refined fx {fx:.3} +- {std:.3} px against the true {true_fx:.3} px"
+        );
+    }
+    // A right file: the refinement neither moves the focal length off nor trades the base for
+    // it beyond its own (larger) std.
+    assert!(
+        refined_right.base_mm <= fixed_right.base_mm + 3.0 * x0_std,
+        "refining a right camera file moved the base from {:.3} to {:.3} mm",
+        fixed_right.base_mm,
+        refined_right.base_mm
     );
 }
