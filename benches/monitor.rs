@@ -14,7 +14,8 @@
 //!
 //! Each at the demo's 1280x720 and, the same cell seen by a camera of more pixels (the same
 //! field of view), at 1920x1080 and 4608x2592 (a 12 MP sensor such as the Raspberry Pi Camera
-//! Module 3's); `CELLWATCH_BENCH_SIZES=1280x720` runs one size.
+//! Module 3's); `CELLWATCH_BENCH_SIZES=1280x720` runs one size, and `cargo test` (which runs
+//! each bench once, as a check) the 720p one only.
 //!
 //! The goal is `steady_state_loop` at least 3x faster than `full_frame_detect_markers`. fps on
 //! one core: `taskset -c 0 cargo bench --bench monitor`, then 1000 / median ms; on the box's
@@ -122,6 +123,9 @@ fn bench(c: &mut Criterion) {
                 )
             })
             .collect(),
+        // `cargo test --all-targets` runs each bench once to check it works (no `--bench`
+        // argument): the 720p cell is enough for that, and the larger renders take a minute.
+        Err(_) if !std::env::args().any(|a| a == "--bench") => SIZES[..1].to_vec(),
         Err(_) => SIZES.to_vec(),
     };
     for size in sizes {
