@@ -11,3 +11,4 @@ pub mod record;
 pub mod robot_cell;
 pub mod run;
 pub mod service;
+pub mod watch_check;

@@ -475,7 +475,7 @@ pub fn run(
 /// (`index / fps`) unless it shows a live robot (the robot half's joint feed): then its frames
 /// follow the robot in real time, and the stillness rule's `settle_s` and the robot's holds
 /// must be measured on one clock, the monotonic one, however fast the frames are rendered.
-struct LoopClock {
+pub(crate) struct LoopClock {
     started: Instant,
     live: bool,
     fps: f64,
@@ -486,7 +486,7 @@ struct LoopClock {
 }
 
 impl LoopClock {
-    fn new(config: &RunConfig) -> LoopClock {
+    pub(crate) fn new(config: &RunConfig) -> LoopClock {
         let recorded_s = match config.camera.source() {
             crate::capture::CameraSourceSpec::Images(dir) => {
                 match crate::store::recording::read_timestamps(dir) {
@@ -520,7 +520,7 @@ impl LoopClock {
     /// Now, for frame `index`: recordings and rendered cells keep their own timing; a live
     /// camera's frames are timed by the monotonic clock (a dropped frame must not slow the
     /// clock down).
-    fn at_frame(&mut self, index: u64) -> Now {
+    pub(crate) fn at_frame(&mut self, index: u64) -> Now {
         self.monitor_s = if self.live {
             self.started.elapsed().as_secs_f64()
         } else {

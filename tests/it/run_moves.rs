@@ -435,3 +435,85 @@ fn a_threshold_at_the_smallest_detectable_move_holds_on_a_rendered_cell() {
         );
     }
 }
+
+/// `check-config --watch S` watches the configured camera through the appliance's own frame
+/// work (a scratch store, no broker) and says per component the smallest move it can tell
+/// against its thresholds: the demo cell at 5 fps for 16 s, fixture-a at the demo's 1.5 mm
+/// (well above its figure), fixture-b at 0.5 mm (below it). The configured state directory is
+/// not touched.
+#[test]
+fn check_config_watch_says_which_thresholds_the_views_can_hold() {
+    let dir = scratch_dir("check_config_watch");
+    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("demo");
+    std::fs::copy(demo.join("rigs.toml"), dir.join("rigs.toml")).unwrap();
+    let scenario = std::fs::read_to_string(demo.join("scenario.toml")).unwrap();
+    // The static cell: the demo's scenario up to its push, at 5 fps.
+    let scenario = scenario[..scenario.find("[[move]]").unwrap()]
+        .replace("fps = 10.0", "fps = 5.0")
+        .replace("duration_s = 16.0", "duration_s = 60.0");
+    std::fs::write(dir.join("scenario.toml"), scenario).unwrap();
+    let config = std::fs::read_to_string(demo.join("run.toml")).unwrap();
+    let config = config[..config.find("\n[mqtt]\n").unwrap()]
+        .replace(
+            "state_dir = \"../target/demo/state\"",
+            "state_dir = \"state\"",
+        )
+        .replace("fps = 10.0", "fps = 5.0");
+    let at = config.find("name = \"fixture-b\"").unwrap();
+    let config = format!(
+        "{}{}\n",
+        &config[..at],
+        config[at..].replacen("threshold_mm = 1.5", "threshold_mm = 0.5", 1)
+    );
+    let path = dir.join("run.toml");
+    std::fs::write(&path, config).unwrap();
+
+    let out = crate::support::cellwatch(&["check-config", path.to_str().unwrap(), "--watch", "16"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{text}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = |name: &str| {
+        text.lines()
+            .find(|l| l.contains(&format!("{name}: ")) && l.contains("tells a move"))
+            .unwrap_or_else(|| panic!("no watch line for {name}:\n{text}"))
+            .to_string()
+    };
+    let fixture_a = line("fixture-a");
+    assert!(fixture_a.starts_with("  fixture-a: ok:"), "{fixture_a}");
+    let fixture_b = line("fixture-b");
+    assert!(
+        fixture_b.starts_with("warning: fixture-b:")
+            && fixture_b.contains("threshold_mm = 0.5 is below")
+            && fixture_b.contains("noise will raise false alarms"),
+        "{fixture_b}"
+    );
+    // The figure itself: between the one-view scatter's order and the thresholds.
+    let told_mm: f64 = fixture_a
+        .split("tells a move of ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap();
+    assert!((0.1..1.0).contains(&told_mm), "{fixture_a}");
+    assert!(
+        text.trim_end().ends_with("ok: the run config is valid"),
+        "{text}"
+    );
+    assert!(
+        !dir.join("state").exists(),
+        "the configured state_dir was written"
+    );
+
+    // A measure config (no device_id) has no components to watch.
+    let measure = dir.join("measure.toml");
+    std::fs::write(&measure, "rigs = \"rigs.toml\"\n").unwrap();
+    let out =
+        crate::support::cellwatch(&["check-config", measure.to_str().unwrap(), "--watch", "5"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("--watch needs a run config"), "{stderr}");
+}
