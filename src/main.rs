@@ -52,6 +52,8 @@ enum Command {
     SimulateLog(cli::simulate_log::SimulateLogArgs),
     /// Detect markers and rig poses (camera_from_rig) in images.
     Detect(cli::detect::DetectArgs),
+    /// The camera: intrinsics from images of a planar board.
+    Camera(cli::camera::CameraArgs),
     /// Marker rigs: print a planar rig as SVG at exact millimetre scale.
     Rig(cli::rig::RigArgs),
     /// Record a session live: joints from the robot, frames from the camera, K frames per stop.
@@ -102,6 +104,7 @@ fn main() -> ExitCode {
         Command::Simulate(a) => cli::simulate::run(a, &progress),
         Command::SimulateLog(a) => cli::simulate_log::run(a),
         Command::Detect(a) => cli::detect::run(a),
+        Command::Camera(a) => cli::camera::run(a, &progress),
         Command::Rig(a) => cli::rig::run(a),
         Command::Measure(a) => cli::measure::run(a, &progress),
         Command::Run(a) => cli::run::run(a),

@@ -4,6 +4,7 @@
 
 pub mod appliance;
 pub mod calibrate;
+pub mod camera_calibration;
 pub mod controls;
 pub mod controls_thread;
 pub mod measure;

@@ -8,9 +8,13 @@
 //! Owns the orchestration only, and is pure: the images are read and processed by the caller
 //! (`crate::app::calibrate` reads a session's files through `crate::vision::FramePipeline`;
 //! a live source can feed a [`Calibrator`] the same way), the mathematics is `solve`'s.
+//!
+//! [`intrinsics`] is the other calibration: a camera's own intrinsics from views of a planar
+//! board (`cellwatch camera calibrate`).
 
 pub mod advice;
 pub mod gate;
+pub mod intrinsics;
 pub mod mistakes;
 pub mod record;
 

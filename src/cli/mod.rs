@@ -11,6 +11,7 @@
 use std::path::PathBuf;
 
 pub mod calibrate;
+pub mod camera;
 pub mod check_config;
 pub mod detect;
 pub mod identify;
@@ -86,6 +87,8 @@ pub enum CliError {
     #[error(transparent)]
     Vision(#[from] crate::vision::VisionError),
     #[error(transparent)]
+    CameraCalibration(#[from] crate::app::camera_calibration::CameraCalibrationError),
+    #[error(transparent)]
     Measure(#[from] crate::app::measure::MeasureError),
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
@@ -133,6 +136,7 @@ impl CliError {
             | CliError::Solve(_)
             | CliError::Calibrate(_)
             | CliError::Vision(_)
+            | CliError::CameraCalibration(_)
             | CliError::Config(_)
             | CliError::Usage(_)
             | CliError::UnreadableImages { .. } => ErrorKind::BadInput,

@@ -46,6 +46,13 @@ impl Progress {
 pub struct Bar(Option<ProgressBar>);
 
 impl Bar {
+    /// Changes the total (a job that learns it only once it starts).
+    pub fn set_length(&self, total: usize) {
+        if let Some(b) = &self.0 {
+            b.set_length(total as u64);
+        }
+    }
+
     pub fn set(&self, done: usize) {
         if let Some(b) = &self.0 {
             b.set_position(done as u64);

@@ -20,6 +20,7 @@
 //! [`calibration`] (calibrate), [`log_truth`] (simulate-log), built from [`json`]'s pieces.
 
 pub mod calibration;
+pub mod camera;
 pub mod detect;
 pub mod json;
 pub mod log_truth;

@@ -386,6 +386,32 @@ impl CameraModel {
             join(d)
         )
     }
+
+    /// [`Self::to_yaml_string`] with what a calibration adds, under the keys OpenCV's own
+    /// calibration sample and `calibrateCameraExtended` use: `avg_reprojection_error` (rms, px),
+    /// `nr_of_frames` (views) and, when given, `std_deviations_intrinsics` (one column: fx fy
+    /// cx cy k1 k2 p1 p2 k3 [k4 k5 k6], the order of OpenCV's output of that name). Readers of
+    /// camera files (OpenCV's and cellwatch's) skip keys they do not use.
+    pub fn to_yaml_string_with_fit(
+        &self,
+        rms_px: f64,
+        views: usize,
+        std: Option<&[f64]>,
+    ) -> String {
+        let mut text = self.to_yaml_string();
+        text.push_str(&format!(
+            "avg_reprojection_error: {rms_px:e}\nnr_of_frames: {views}\n"
+        ));
+        if let Some(std) = std.filter(|s| s.iter().all(|v| v.is_finite())) {
+            let data: Vec<String> = std.iter().map(|v| format!("{v:e}")).collect();
+            text.push_str(&format!(
+                "std_deviations_intrinsics: !!opencv-matrix\n   rows: {}\n   cols: 1\n   dt: d\n   data: [ {} ]\n",
+                std.len(),
+                data.join(", ")
+            ));
+        }
+        text
+    }
 }
 
 fn strip(e: &VisionError) -> String {

@@ -6,8 +6,9 @@
 //! with the corners' Cramér–Rao bound (`step_edge`, `corner_bound`), rig poses by PnP
 //! (`pose`), the frame
 //! pipeline of one camera that every consumer goes through (`pipeline`: size check, detection,
-//! poses, corner identities), the pure-Rust synthetic renderer (`render`) and the printable SVG
-//! of a planar rig (`svg`).
+//! poses, corner identities), the pure-Rust synthetic renderer (`render`), the printable SVG
+//! of a planar rig (`svg`) and OpenCV's `calibrateCamera` (`calibrate_camera`: the start of
+//! `camera calibrate`'s own adjustment, and its reference in the tests).
 //!
 //! This is the only module that imports `opencv` (which of its files do is the one list
 //! `ONE_ROOM` in `tests/it/layers.rs`, checked against the tree); the camera model, rigs,
@@ -16,6 +17,7 @@
 //! image coordinates pixels with OpenCV's pixel-centre convention (the centre of pixel (0, 0)
 //! is at (0.0, 0.0)); transforms are `a_from_b` (`crate::geometry::Pose`).
 
+pub mod calibrate_camera;
 pub mod camera;
 pub mod corner_bound;
 pub mod corners;

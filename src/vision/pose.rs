@@ -126,7 +126,7 @@ fn rvec_tvec(pose: &Pose) -> Result<(Mat, Mat), VisionError> {
     Ok((rv, tv))
 }
 
-fn pose_from_mats(rvec: &Mat, tvec: &Mat) -> Result<Pose, VisionError> {
+pub(crate) fn pose_from_mats(rvec: &Mat, tvec: &Mat) -> Result<Pose, VisionError> {
     let get = |m: &Mat, i: i32| -> Result<f64, VisionError> {
         if m.depth() == opencv::core::CV_32F {
             Ok(*m.at::<f32>(i).map_err(cv("pose"))? as f64)

@@ -76,6 +76,7 @@ pub const ONE_ROOM: &[(&str, &[&str])] = &[
     (
         "opencv",
         &[
+            "src/vision/calibrate_camera.rs",
             "src/vision/detect.rs",
             "src/vision/dictionary.rs",
             "src/vision/pose.rs",

@@ -4,6 +4,7 @@
 mod appliance;
 mod broker;
 mod calibrate;
+mod camera_calibration;
 mod cameras;
 mod cli;
 mod corner_bound;
