@@ -13,7 +13,8 @@
 //!   the LED; the only gpiocdev importer), `mqtt` (the only rumqttc importer), `time` (the
 //!   injected clocks), `sim` (the virtual cell), `report` (text, JSON and HTML output), `app`
 //!   (the jobs that wire the core to the shell, and the appliance's shell that carries out
-//!   the core's effects), `cli` (arguments to jobs).
+//!   the core's effects), `web` (the optional read-only live view over HTTP, off the frame
+//!   loop; wired by `app`), `cli` (arguments to jobs).
 //!
 //! Dependencies point from the shell into the core, never back, and the rooms form no import
 //! cycle (`tests/it/layers.rs`). Frames are named `a_from_b` (the word-to-letter glossary
@@ -43,3 +44,4 @@ pub mod solve;
 pub mod store;
 pub mod time;
 pub mod vision;
+pub mod web;

@@ -60,6 +60,9 @@ enum Command {
     Run(cli::run::RunArgs),
     /// Record frames of the config's camera as a recording `images:DIR` plays back.
     Record(cli::record::RecordArgs),
+    /// Aim and focus the camera: per rig every second, markers seen, their size, edge
+    /// sharpness and position std; the live view when [web] is configured. No MQTT, no store.
+    Aim(cli::aim::AimArgs),
     /// Validate a config file and print what it resolved to (exit 2 when it is not valid).
     CheckConfig(cli::check_config::CheckConfigArgs),
 }
@@ -106,6 +109,7 @@ fn main() -> ExitCode {
         Command::Measure(a) => cli::measure::run(a, &progress),
         Command::Run(a) => cli::run::run(a),
         Command::Record(a) => cli::record::run(a, &progress),
+        Command::Aim(a) => cli::aim::run(a, &progress),
         Command::CheckConfig(a) => cli::check_config::run(a).map(Outcome::success),
     };
     let Outcome { stdout, mut errors } =

@@ -11,6 +11,7 @@
 //! Must not touch: decisions (what to publish, when a layout is stored, what a request
 //! answers), rumqttc types (the `mqtt` room), pixels.
 
+use std::collections::VecDeque;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -29,6 +30,8 @@ use crate::store::versioned::{VersionedError, VersionedStore};
 
 /// Layout versions kept.
 const KEEP_LAYOUT_VERSIONS: usize = 50;
+/// Events kept for [`Appliance::recent_events`].
+pub const RECENT_EVENTS: usize = 20;
 /// Link events handed to the core per [`Appliance::service_link`].
 pub const LINK_EVENTS_PER_SERVICE: usize = 256;
 
@@ -55,6 +58,11 @@ pub struct Appliance {
     robot_actions: Vec<RecalibrationAction>,
     /// The effects being carried out (its buffer is reused).
     batch: Vec<Effect>,
+    /// The events topic, and the last events raised (payloads, oldest first) with their
+    /// count since start: what the live view shows (`crate::web`).
+    events_topic: String,
+    recent_events: VecDeque<String>,
+    events_raised: u64,
 }
 
 impl std::fmt::Debug for Appliance {
@@ -130,6 +138,9 @@ impl Appliance {
             seen_requests,
             robot_actions: Vec::new(),
             batch: Vec::new(),
+            events_topic,
+            recent_events: VecDeque::new(),
+            events_raised: 0,
         };
         app.carry_out();
         Ok(app)
@@ -145,6 +156,17 @@ impl Appliance {
         let result = input(&mut self.core);
         self.carry_out();
         result
+    }
+
+    /// The last events raised since start (their JSON payloads, oldest first; at most
+    /// [`RECENT_EVENTS`]).
+    pub fn recent_events(&self) -> impl Iterator<Item = &str> + '_ {
+        self.recent_events.iter().map(String::as_str)
+    }
+
+    /// Events raised since start.
+    pub fn events_raised(&self) -> u64 {
+        self.events_raised
     }
 
     /// The recalibration's robot actions since the last call, for the robot room.
@@ -191,10 +213,20 @@ impl Appliance {
                 seq,
                 topic,
                 payload,
-            } => match self.outbox.push(seq, &topic, &payload) {
-                Ok(()) => self.core.store_ok(StoreKind::Outbox),
-                Err(e) => self.core.event_not_stored(seq, e.to_string()),
-            },
+            } => {
+                if topic == self.events_topic {
+                    self.events_raised += 1;
+                    if self.recent_events.len() == RECENT_EVENTS {
+                        self.recent_events.pop_front();
+                    }
+                    self.recent_events
+                        .push_back(String::from_utf8_lossy(&payload).into_owned());
+                }
+                match self.outbox.push(seq, &topic, &payload) {
+                    Ok(()) => self.core.store_ok(StoreKind::Outbox),
+                    Err(e) => self.core.event_not_stored(seq, e.to_string()),
+                }
+            }
             Effect::RemoveEvent { seq } => {
                 if let Err(e) = self.outbox.ack(seq) {
                     log(LogLevel::Warn, &e.to_string());

@@ -2,10 +2,12 @@
 //! inputs through `store`, `capture` and `joints`, runs the core, and returns its result; it
 //! prints nothing (only `main` does).
 
+pub mod aim;
 pub mod appliance;
 pub mod calibrate;
 pub mod controls;
 pub mod controls_thread;
+pub mod live_view;
 pub mod measure;
 pub mod record;
 pub mod robot_cell;

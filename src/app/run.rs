@@ -15,6 +15,7 @@
 //!
 //! Must not touch: the monitor's decisions, payload formats, rumqttc.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use sha2::{Digest, Sha256};
@@ -44,6 +45,7 @@ use crate::time::Backoff;
 use crate::vision::tracking::marker_contrast;
 use crate::vision::uncertainty::pose_sigma;
 use crate::vision::{FramePipeline, VisionError};
+use crate::web::live::{FrameTimes, LiveFeed, LiveView};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -347,6 +349,9 @@ pub struct FrameWork {
     last_camera_from_world: Option<Pose>,
     last_camera_from_tool: Option<RigView>,
     last_world_seen: bool,
+    /// The live view's slot (`[web]`): each frame handed over by a copy into reused buffers.
+    live: Option<LiveFeed>,
+    frame_index: u64,
 }
 
 impl FrameWork {
@@ -364,7 +369,14 @@ impl FrameWork {
             last_camera_from_world: None,
             last_camera_from_tool: None,
             last_world_seen: false,
+            live: None,
+            frame_index: 0,
         })
+    }
+
+    /// Hands every frame from now on to the live view (`crate::web`).
+    pub fn attach_live(&mut self, view: Arc<LiveView>) {
+        self.live = Some(LiveFeed::new(view));
     }
 
     /// The last frame's world rig view, when it was usable.
@@ -401,6 +413,7 @@ impl FrameWork {
         now: Now,
     ) -> Result<Result<StepReport, VisionError>, ApplianceError> {
         let camera = *self.pipeline.camera();
+        let started = Instant::now();
         let observation = match self.pipeline.process_tracked(image) {
             Ok(o) => o,
             Err(e) => return Ok(Err(e)),
@@ -456,8 +469,40 @@ impl FrameWork {
             camera_from_world: world,
             camera_from_component: &self.view_poses,
         };
+        let decided = Instant::now();
         let report = app.step(|core| core.on_frame(now, &view))?;
+        if let Some(live) = self.live.as_mut() {
+            let times = FrameTimes {
+                vision_ms: (decided - started).as_secs_f64() * 1e3,
+                decide_ms: decided.elapsed().as_secs_f64() * 1e3,
+            };
+            let (world_rig, rigs, poses) = (self.world_rig, &self.component_rigs, &self.view_poses);
+            let usable = |rig: usize| {
+                (rig == world_rig && world.is_some())
+                    || rigs
+                        .iter()
+                        .zip(poses)
+                        .any(|(r, p)| *r == rig && p.is_some())
+            };
+            let core = app.core();
+            live.offer(
+                image,
+                observation,
+                self.frame_index,
+                now.monitor_s,
+                times,
+                usable,
+                |i| core.monitor().state(i),
+            );
+        }
+        self.frame_index += 1;
         Ok(Ok(report))
+    }
+
+    /// The source's index of the next frame (the live view shows it); without it, frames are
+    /// counted from 0.
+    pub fn set_frame_index(&mut self, index: u64) {
+        self.frame_index = index;
     }
 }
 
@@ -570,6 +615,20 @@ pub fn run_with_controls(
         None => open_controls(config, &mut app),
     };
     let mut work = FrameWork::new(config)?;
+    // The live view is optional and never in the way: an address that cannot be listened on
+    // is a warning and the box watches without it (like the button).
+    let live = match crate::app::live_view::start(config, "run") {
+        Ok(Some(live)) => {
+            tracing::info!("live view on {}", live.url());
+            work.attach_live(live.view.clone());
+            Some(live)
+        }
+        Ok(None) => None,
+        Err(e) => {
+            tracing::warn!("{e}; running without the live view");
+            None
+        }
+    };
     let sim_joints = SharedJoints::new();
     let mut robot = RobotCell::new(config, Some(sim_joints.clone()));
     let mut clock = LoopClock::new(config);
@@ -590,6 +649,9 @@ pub fn run_with_controls(
                  robot: &mut Option<RobotCell>,
                  clock: &LoopClock|
      -> Result<(), RunError> {
+        if let Some(l) = &live {
+            l.refresh(app, None);
+        }
         app.service_link(Duration::from_millis(100), clock.now())?;
         controls.tick(app, clock.ms_since_start(), clock.now())?;
         if let Some(r) = robot.as_mut() {
@@ -679,7 +741,11 @@ pub fn run_with_controls(
                     break;
                 }
             };
+            if let Some(l) = &live {
+                l.view.note_capture_ms(t0.elapsed().as_secs_f64() * 1e3);
+            }
             let now = clock.at_frame(frame.index);
+            work.set_frame_index(frame.index);
             let report = match work.frame(&mut app, &frame.image, now)? {
                 Ok(r) => r,
                 Err(e) => {
@@ -735,6 +801,9 @@ pub fn run_with_controls(
             }
             app.service_link(Duration::ZERO, now)?;
             controls.tick(&mut app, clock.ms_since_start(), now)?;
+            if let Some(l) = &live {
+                l.refresh(&app, Some(stats.dropped));
+            }
         }
     };
     service.stopping();

@@ -10,6 +10,7 @@
 
 use std::path::PathBuf;
 
+pub mod aim;
 pub mod calibrate;
 pub mod check_config;
 pub mod detect;

@@ -61,6 +61,10 @@
 //! line = "CW_LED"
 //! # chip = "gpiochip0"
 //! active_low = false                   # default false: on drives high
+//!
+//! [web]                                # optional: the live view (crate::web); off without it
+//! listen = "127.0.0.1:8080"            # default; another address needs token_file
+//! # token_file = "web.token"           # Authorization: Bearer <token> or ?token=<token>
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -78,6 +82,7 @@ use super::sections::{
     self, ButtonConfig, CameraConfig, LedConfig, RawBoardRef, RawButton, RawCamera, RawJoints,
     RawLed, RigSet,
 };
+use super::web::{web, RawWeb, WebConfig};
 use super::{ConfigError, ConfigFile, MeasureConfig};
 use crate::monitor::{ComponentSpec, MonitorOptions};
 use crate::vision::Rig;
@@ -106,6 +111,7 @@ struct RawRunFile {
     gate: Option<RawGate>,
     button: Option<RawButton>,
     led: Option<RawLed>,
+    web: Option<RawWeb>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -158,6 +164,8 @@ pub struct RunConfig {
     /// The robot half (`[joints]`, the robot's model, `[tool]`, `[protocol]`, `[gate]`):
     /// the robot watched and recalibrated; `None` without `[joints]`.
     pub robot: Option<RobotSetup>,
+    /// `[web]`: the live view; `None`: off.
+    pub web: Option<WebConfig>,
 }
 
 fn valid_topic_level(s: &str) -> bool {
@@ -329,6 +337,7 @@ impl RunConfig {
         let calibration_file = calibration_file(&cfg, raw.robot.as_ref())?;
         let button = sections::button(&cfg, raw.button.as_ref())?;
         let led = sections::led(&cfg, raw.led.as_ref(), button.as_ref())?;
+        let web = web(&cfg, raw.web.as_ref())?;
         Ok(RunConfig {
             file: cfg,
             device_id,
@@ -349,6 +358,7 @@ impl RunConfig {
             button,
             led,
             robot,
+            web,
         })
     }
 
@@ -462,6 +472,16 @@ impl RunConfig {
         }
         if let Some(l) = &self.led {
             s.push_str(&format!("led: {}\n", gpio(&l.line)));
+        }
+        if let Some(w) = &self.web {
+            s.push_str(&format!(
+                "web: live view on http://{}/{}\n",
+                w.listen,
+                match &w.token {
+                    Some((_, path)) => format!(" (token from {})", path.display()),
+                    None => String::new(),
+                }
+            ));
         }
         s
     }

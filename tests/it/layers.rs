@@ -41,12 +41,13 @@ const PURE_CORE: &[&str] = &[
 /// The rooms of the IO shell: the core may not depend on them.
 const SHELL_ROOMS: &[&str] = &[
     "store", "capture", "joints", "mqtt", "app", "cli", "report", "hw", "sim", "config", "time",
+    "web",
 ];
 
 /// What the pure core must not use, with the reason shown on failure.
 const FORBIDDEN_IN_CORE: &[(&str, &str)] = &[
     ("std::fs", "file IO belongs in store/ (or app/)"),
-    ("std::net", "sockets belong in joints/, mqtt/ or app/"),
+    ("std::net", "sockets belong in joints/, mqtt/, web/ or app/"),
     ("std::io::stdin", "input belongs in cli/"),
     (
         "Instant",

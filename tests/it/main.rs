@@ -29,3 +29,4 @@ mod support;
 mod ur_cell;
 mod vision;
 mod vision_io;
+mod web;

@@ -9,10 +9,12 @@ use std::path::Path;
 
 use cellwatch::alloc_count::{allocations_during, CountingAllocator};
 use cellwatch::app::appliance::Appliance;
+use cellwatch::app::live_view;
 use cellwatch::app::run::{appliance_options, open_source, FrameWork};
 use cellwatch::appliance::Now;
 use cellwatch::config::run::RunConfig;
 use cellwatch::vision::{FramePath, GreyImage};
+use cellwatch::web::live::LiveView;
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -46,6 +48,11 @@ fn the_steady_state_frame_loop_allocates_nothing() {
     let mut app =
         Appliance::open(&config.state_dir, appliance_options(&config), None, None).unwrap();
     let mut work = FrameWork::new(&config).unwrap();
+    // The live view's slot attached and watched (a snapshot asked for): every frame is then
+    // copied into it, through reused buffers.
+    let view = LiveView::new(live_view::setup(&config, "run"));
+    view.demand();
+    work.attach_live(view.clone());
     let mut source = open_source(&config, &Default::default()).unwrap();
     // Frames 0..58 (5.8 s; the demo pushes its fixture at 6 s).
     let frames: Vec<GreyImage> = (0..58)
@@ -86,4 +93,10 @@ fn the_steady_state_frame_loop_allocates_nothing() {
     }
     assert!(tracked >= 10, "only {tracked} tracked frames");
     assert_eq!(total, 0);
+    // The slot holds the last frame handed over.
+    let handed = view.with_frame(|f| (f.seq, f.image.width(), f.observation.markers.len()));
+    assert_eq!(view.frames() as usize, frames.len());
+    assert!(handed.0 > 0);
+    assert_eq!(handed.1, 1280);
+    assert!(handed.2 > 0);
 }
