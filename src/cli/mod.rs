@@ -10,6 +10,7 @@
 
 use std::path::PathBuf;
 
+pub mod aim;
 pub mod calibrate;
 pub mod camera;
 pub mod check_config;
