@@ -220,7 +220,14 @@ fn the_live_view_serves_the_page_the_state_the_metrics_and_snapshots() {
         ),
     );
     let _run = start(&dir, "run", &[]);
-    let state = wait_ready(port, "", &dir.join("run.log"));
+    let mut state = wait_ready(port, "", &dir.join("run.log"));
+    // The events come with the status part, refreshed every 0.5 s after the frame part that
+    // shows the references: wait for that refresh.
+    let until = Instant::now() + Duration::from_secs(10);
+    while state["events"].as_array().is_none_or(|e| e.len() < 2) && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(200));
+        state = wait_ready(port, "", &dir.join("run.log"));
+    }
     // /api/state holds the components, their thresholds and the world rig.
     let names: Vec<&str> = state["components"]
         .as_array()
