@@ -405,31 +405,5 @@ pub fn write_camera_report(
         ("coverage.svg", coverage_svg(r)),
         ("index.html", report_html(r, images_dir)),
     ];
-    let write_error = |path: PathBuf| move |source| ReportError::Write { path, source };
-    if out_dir.file_name().is_none() {
-        return Err(write_error(out_dir.to_path_buf())(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "name the report directory itself (not . or ..); it is replaced whole",
-        )));
-    }
-    if let Some(parent) = out_dir.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(write_error(out_dir.to_path_buf()))?;
-    }
-    let staged = crate::store::atomic_file::temp_path_beside(out_dir);
-    std::fs::create_dir(&staged).map_err(write_error(out_dir.to_path_buf()))?;
-    let written = files
-        .iter()
-        .try_for_each(|(name, contents)| {
-            crate::store::atomic_file::write_atomically(&staged.join(name), contents.as_bytes())
-                .map_err(write_error(out_dir.join(name)))
-        })
-        .and_then(|()| {
-            crate::store::atomic_file::replace_dir(&staged, out_dir, holds_only_a_camera_report)
-                .map_err(write_error(out_dir.to_path_buf()))
-        });
-    if written.is_err() {
-        let _ = std::fs::remove_dir_all(&staged);
-    }
-    written?;
-    Ok(out_dir.join("index.html"))
+    super::write_report_dir(out_dir, &files, holds_only_a_camera_report)
 }

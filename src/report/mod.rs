@@ -144,6 +144,17 @@ pub fn write_report(
     advice: Option<&Advice>,
 ) -> Result<PathBuf, ReportError> {
     let files = render_report(session, c, advice)?;
+    write_report_dir(out_dir, &files, holds_only_a_report)
+}
+
+/// Writes `files` (name, contents) into `out_dir` whole: staged in a directory beside it, then
+/// swapped in, replacing a previous one only where `may_replace` says it holds nothing else;
+/// returns the path of `index.html`. A previous report stays as it was when anything fails.
+pub(crate) fn write_report_dir<S: AsRef<str>>(
+    out_dir: &Path,
+    files: &[(&str, S)],
+    may_replace: fn(&Path) -> bool,
+) -> Result<PathBuf, ReportError> {
     let write_error = |path: PathBuf| move |source| ReportError::Write { path, source };
     if out_dir.file_name().is_none() {
         return Err(write_error(out_dir.to_path_buf())(std::io::Error::new(
@@ -159,11 +170,14 @@ pub fn write_report(
     let written = files
         .iter()
         .try_for_each(|(name, contents)| {
-            crate::store::atomic_file::write_atomically(&staged.join(name), contents.as_bytes())
-                .map_err(write_error(out_dir.join(name)))
+            crate::store::atomic_file::write_atomically(
+                &staged.join(name),
+                contents.as_ref().as_bytes(),
+            )
+            .map_err(write_error(out_dir.join(name)))
         })
         .and_then(|()| {
-            crate::store::atomic_file::replace_dir(&staged, out_dir, holds_only_a_report)
+            crate::store::atomic_file::replace_dir(&staged, out_dir, may_replace)
                 .map_err(write_error(out_dir.to_path_buf()))
         });
     if written.is_err() {
