@@ -111,11 +111,13 @@ fn open_scenario(
     let name = path
         .file_name()
         .map_or(String::new(), |n| n.to_string_lossy().into_owned());
-    let source = Box::new(ScenarioSource::with_joints(
-        renderer,
-        &name,
-        setup.joints.clone(),
-    ));
+    let source = ScenarioSource::with_joints(renderer, &name, setup.joints.clone());
+    // A caller with a robot drives the rendered one from its live joint feed: the scene then
+    // keeps the robot's clock (real time), as the run loop's monitor clock does.
+    let source = Box::new(match setup.robot {
+        Some(_) => source.follow_real_time(),
+        None => source,
+    });
     Ok(Box::new(RenderThread::spawn(source)?))
 }
 

@@ -4,8 +4,13 @@
 //! scenario at n / fps, so the monitor's clock is the frame time. With a `[robot]` in the
 //! scenario, each frame draws the tool rig at the joints currently in [`ScenarioSource::joints`]
 //! (the run loop sets them to its latest joint reading); before any, at the home joints.
+//! Such a cell follows a live robot ([`ScenarioSource::follow_real_time`]): its clock is then
+//! the seconds since its first frame, the robot's clock, not the frame count, so a move at
+//! `at_s` comes at that time however fast the frames are rendered and processed.
 //!
 //! Must not touch: detection, the monitor.
+
+use std::time::Instant;
 
 use super::sim::SharedJoints;
 use super::{CaptureError, Frame, FrameSource};
@@ -19,6 +24,15 @@ pub struct ScenarioSource {
     next: u64,
     frame: Frame,
     name: String,
+    clock: SceneClock,
+}
+
+/// What time a frame shows.
+enum SceneClock {
+    /// Frame n at n / fps.
+    FrameCount,
+    /// The seconds since the first frame (its instant, once it is rendered).
+    RealTime(Option<Instant>),
 }
 
 impl ScenarioSource {
@@ -40,6 +54,28 @@ impl ScenarioSource {
             next: 0,
             frame: Frame::empty(),
             name: name.to_string(),
+            clock: SceneClock::FrameCount,
+        }
+    }
+
+    /// Keeps the scenario on real time (see the module docs) when it has a `[robot]`: for a
+    /// caller that drives that robot from a live joint feed. Without a robot, frames stay at
+    /// n / fps.
+    pub fn follow_real_time(mut self) -> ScenarioSource {
+        if self.renderer.scenario().robot.is_some() {
+            self.clock = SceneClock::RealTime(None);
+        }
+        self
+    }
+
+    /// The scene time of the next frame, s.
+    fn next_time_s(&mut self) -> f64 {
+        match &mut self.clock {
+            SceneClock::FrameCount => self.renderer.time_of(self.next),
+            SceneClock::RealTime(started) => started
+                .get_or_insert_with(Instant::now)
+                .elapsed()
+                .as_secs_f64(),
         }
     }
 
@@ -56,14 +92,26 @@ impl ScenarioSource {
 
 impl FrameSource for ScenarioSource {
     fn next_frame(&mut self) -> Result<Option<&Frame>, CaptureError> {
-        if let Some(n) = self.renderer.scenario().frame_count() {
-            if self.next >= n {
-                return Ok(None);
-            }
+        let time_s = self.next_time_s();
+        let ended = match self.clock {
+            SceneClock::FrameCount => self
+                .renderer
+                .scenario()
+                .frame_count()
+                .is_some_and(|n| self.next >= n),
+            SceneClock::RealTime(_) => self
+                .renderer
+                .scenario()
+                .duration_s
+                .is_some_and(|d| time_s >= d),
+        };
+        if ended {
+            return Ok(None);
         }
         let rendered = if self.renderer.scenario().robot.is_some() {
             self.joints.read_into(&mut self.q_rad);
-            self.renderer.render_at(self.next, Some(&self.q_rad))
+            self.renderer
+                .render_at_time(self.next, time_s, Some(&self.q_rad))
         } else {
             self.renderer.render(self.next)
         };
@@ -93,9 +141,14 @@ mod tests {
     use crate::sim::virtual_cell::VirtualCell;
 
     fn source(robot: bool) -> (ScenarioSource, VirtualCell) {
+        source_with(robot, "duration_s = 0.3\n")
+    }
+
+    /// `head`: top-level keys, each with its newline.
+    fn source_with(robot: bool, head: &str) -> (ScenarioSource, VirtualCell) {
         let cell = VirtualCell::new(RobotModel::preset("ur3").unwrap(), 1, 320, 180);
         let text = format!(
-            "duration_s = 0.3\nsupersampling = 1\ncamera_target_mm = [145.0, 75.0, 30.0]\n{}",
+            "{head}supersampling = 1\ncamera_target_mm = [145.0, 75.0, 30.0]\n{}",
             if robot {
                 "[robot]\nmodel = \"ur3\"\ntool_rig = \"tool\"\n"
             } else {
@@ -131,6 +184,25 @@ mod tests {
         joints.set(&q[..2]);
         let home2 = src.renderer().render_at(2, None).unwrap();
         assert_eq!(src.next_frame().unwrap().unwrap().image, home2);
+        assert!(src.next_frame().unwrap().is_none());
+    }
+
+    #[test]
+    fn following_a_live_robot_the_scene_keeps_real_time_not_the_frame_count() {
+        // 1 s at 1 fps is one frame by the count; on real time, every frame within 1 s of
+        // the first (a few ms each here).
+        let head = "fps = 1.0\nduration_s = 1.0\n";
+        let (src, _) = source_with(true, head);
+        let mut src = src.follow_real_time();
+        for _ in 0..3 {
+            assert!(src.next_frame().unwrap().is_some());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        assert!(src.next_frame().unwrap().is_none());
+        // Without a robot there is no live clock to follow: the count.
+        let (src, _) = source_with(false, head);
+        let mut src = src.follow_real_time();
+        assert!(src.next_frame().unwrap().is_some());
         assert!(src.next_frame().unwrap().is_none());
     }
 

@@ -718,7 +718,18 @@ impl ScenarioRenderer {
     /// set: the home joints); [`Scenario::camera_from_tool`] is where its tool rig is drawn.
     /// A tool rig out of view or behind the camera is simply not seen.
     pub fn render_at(&self, index: u64, q_rad: Option<&[f64]>) -> Result<GreyImage, ScenarioError> {
-        let at = self.scenario.at(self.time_of(index));
+        self.render_at_time(index, self.time_of(index), q_rad)
+    }
+
+    /// [`Self::render_at`] with the scene at `time_s` instead of `index / fps` (a cell that
+    /// follows a live robot keeps the robot's clock); `index` still seeds the sensor noise.
+    pub fn render_at_time(
+        &self,
+        index: u64,
+        time_s: f64,
+        q_rad: Option<&[f64]>,
+    ) -> Result<GreyImage, ScenarioError> {
+        let at = self.scenario.at(time_s);
         let mut scene = Vec::with_capacity(2 + self.component_rigs.len());
         if !at.world_hidden {
             scene.push(RigInScene {

@@ -489,22 +489,27 @@ fn a_second_long_press_cancels_stops_the_program_and_keeps_the_old_calibration()
 fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
     let truth = ur_cell::truth_cell();
     let stops = ur_cell::calibration_path(6, 11);
+    // Holds long enough for settle_s 0.3 and 3 frames at 2 frames a second (a loaded machine).
     let controller = UrCellConfig {
         move_s: 0.4,
-        hold_s: 1.2,
+        hold_s: 2.0,
         sample_pause: Duration::from_millis(8),
         idle: IdleScript::Cycle {
             stops: stops.clone(),
             move_s: 0.4,
-            hold_s: 1.2,
+            hold_s: 2.0,
         },
         ..UrCellConfig::new(stops)
     };
-    // The base moves 2 mm in y at 40 s of the scenario's clock (frame time).
+    // The base moves 2 mm in y at 45 s of the scene's clock: the seconds since the first
+    // frame, as the cell follows the live robot (real time, however slow the frames).
+    const MOVE_AT_S: f64 = 45.0;
     let bench = Bench::new(
         "recalibrate_robot_moved",
         controller,
-        "[[move]]\nat_s = 40.0\nrig = \"robot\"\ntranslation_mm = [0.0, 2.0, 0.0]\n",
+        &format!(
+            "[[move]]\nat_s = {MOVE_AT_S:?}\nrig = \"robot\"\ntranslation_mm = [0.0, 2.0, 0.0]\n"
+        ),
         "calibration = \"commissioning.json\"\nthreshold_mm = 1.0",
         "",
     );
@@ -513,28 +518,51 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
         &truth.world_from_base,
         &truth.flange_from_tool,
     );
+    let robot_states = || -> Vec<serde_json::Value> {
+        bench
+            .sub
+            .messages()
+            .iter()
+            .filter(|r| r.topic.ends_with("/robot/state"))
+            .filter_map(|r| serde_json::from_str(&r.payload).ok())
+            .collect()
+    };
+    let started = Instant::now();
     let (mut run, _button) = InProcess::start(bench.config());
-    let moved = bench.wait_event("robot_moved", Duration::from_secs(240), &|| run.log());
-    let state_before = bench
-        .sub
-        .messages()
-        .iter()
-        .filter(|r| r.topic.ends_with("/robot/state"))
-        .count();
+    // Every state received before MOVE_AT_S after the start was published before the move
+    // (the scene's clock starts later, at the first frame).
+    thread::sleep(Duration::from_secs_f64(MOVE_AT_S).saturating_sub(started.elapsed()));
+    let before = robot_states();
+    let moved = bench.wait_event("robot_moved", Duration::from_secs(400), &|| run.log());
     let log = run.stop();
-    // The first 6 still stops come within about 12 s, long before the move at 40 s of the
-    // scenario's clock (frames are processed faster than 10 per s): the still robot's estimate.
-    let largest_before = bench
-        .sub
-        .messages()
+    let states = robot_states()
         .iter()
-        .filter(|r| r.topic.ends_with("/robot/state"))
-        .filter_map(|r| serde_json::from_str::<serde_json::Value>(&r.payload).ok())
-        .take(6)
-        .map(|s| s["distance_mm"].as_f64().unwrap())
-        .fold(0.0, f64::max);
-    println!("robot/state of the first 6 still stops: largest shift {largest_before:.3} mm");
-    assert!(largest_before < 0.5, "{largest_before} mm\n{log}");
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>()
+        .join("\n");
+    let shift = |s: &serde_json::Value| s["distance_mm"].as_f64().unwrap();
+    let largest_before = before.iter().map(shift).fold(0.0, f64::max);
+    println!(
+        "robot/state before the move: {} still stops, largest shift {largest_before:.3} mm, \
+         the last {:.3} mm",
+        before.len(),
+        before.last().map_or(f64::NAN, shift)
+    );
+    assert!(
+        before.len() >= 2,
+        "the still robot was not watched before the move\nrobot/state:\n{states}\n{log}"
+    );
+    // One stop's estimate carries the view's noise (about 0.5 mm); never an alarm (1 mm), and
+    // the estimate over the recent stops is within 0.5 mm.
+    assert!(
+        largest_before < 1.0 && before.iter().all(|s| s["status"] == "ok"),
+        "{largest_before} mm\nrobot/state:\n{states}\n{log}"
+    );
+    let last_before = shift(before.last().unwrap());
+    assert!(
+        last_before < 0.5,
+        "{last_before} mm\nrobot/state:\n{states}\n{log}"
+    );
     assert_eq!(bench.events("robot_moved").len(), 1, "{log}");
     let d = moved["distance_mm"].as_f64().unwrap();
     let offset = moved["offset_mm"].as_array().unwrap();
@@ -546,7 +574,6 @@ fn the_robot_base_moved_by_2_mm_in_the_rendered_cell_is_one_robot_moved() {
     let error_mm = (ox.powi(2) + (oy - 2.0).powi(2) + oz.powi(2)).sqrt();
     println!("robot_moved: {d:.3} mm, offset ({ox:.3}, {oy:.3}, {oz:.3}) mm: {error_mm:.3} mm from the 2 mm truth");
     assert!(error_mm <= 0.5, "{moved}\n{log}");
-    assert!(state_before > 0, "no …/robot/state before the event");
     assert!(bench.events("returned").is_empty(), "{log}");
     assert!(log.contains("robot_moved robot"), "{log}");
 }
