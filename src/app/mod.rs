@@ -6,6 +6,7 @@ pub mod aim;
 pub mod appliance;
 pub mod calibrate;
 pub mod camera_calibration;
+pub mod camera_views;
 pub mod controls;
 pub mod controls_thread;
 pub mod live_view;

@@ -41,6 +41,18 @@ pub struct CameraCalibrationJson {
     pub out: Option<String>,
     pub findings: Vec<String>,
     pub held_out: Option<HeldOutViewsJson>,
+    /// The live session that took the views (`--live`); `null` for images taken before.
+    pub live: Option<LiveJson>,
+}
+
+/// `--live`: how the session that took the views went.
+#[derive(Debug, Clone, Serialize)]
+pub struct LiveJson {
+    pub frames: u64,
+    pub views: usize,
+    /// Whether the coverage and precision targets were met before it ended.
+    pub targets_met: bool,
+    pub ended: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -183,6 +195,7 @@ pub fn camera_calibration_json(r: &CameraCalibration, out: Option<&Path>) -> Cam
             corners: h.corners,
             views: c.views.len(),
         }),
+        live: None,
     }
 }
 

@@ -5,6 +5,7 @@ mod appliance;
 mod broker;
 mod calibrate;
 mod camera_calibration;
+mod camera_calibration_live;
 mod cameras;
 mod cli;
 mod corner_bound;

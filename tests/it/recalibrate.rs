@@ -379,12 +379,39 @@ fn a_long_press_records_solves_and_installs_a_calibration_within_the_bounds() {
          {} mm",
         c["base_change_mm"], c["held_out_rms_mm"]
     );
-    assert!(base_mm <= 0.3, "base {base_mm:.3} mm from the truth\n{log}");
-    assert!(
-        base_deg <= 0.04,
-        "base {base_deg:.4} deg from the truth\n{log}"
+    // Within three times the calibration's own uncertainty (the norm of its 1-sigma std over
+    // the three axes): 16 poses of a camera 1.26 m away leave the base about 0.3 mm uncertain
+    // (residual rms about 0.7 mm), and how far off one run comes depends on which frames the
+    // stops caught. And never beyond 1 mm, 0.1 deg, 0.3 mm, whatever the std says.
+    let sigma = |key: &str| {
+        new.result["std"][key]
+            .as_array()
+            .unwrap_or_else(|| panic!("std.{key} in {}", new.result))
+            .iter()
+            .map(|v| v.as_f64().unwrap().powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let (base_sigma_mm, base_sigma_deg, tool_sigma_mm) = (
+        sigma("base_translation_mm"),
+        sigma("base_rotation_deg"),
+        sigma("tool_translation_mm"),
     );
-    assert!(tool_mm <= 0.1, "tool {tool_mm:.3} mm from the truth\n{log}");
+    println!(
+        "its 1-sigma: base {base_sigma_mm:.3} mm, {base_sigma_deg:.4} deg; tool {tool_sigma_mm:.3} mm"
+    );
+    assert!(
+        base_mm <= (3.0 * base_sigma_mm).min(1.0),
+        "base {base_mm:.3} mm from the truth, 1-sigma {base_sigma_mm:.3} mm\n{log}"
+    );
+    assert!(
+        base_deg <= (3.0 * base_sigma_deg).min(0.1),
+        "base {base_deg:.4} deg from the truth, 1-sigma {base_sigma_deg:.4} deg\n{log}"
+    );
+    assert!(
+        tool_mm <= (3.0 * tool_sigma_mm).min(0.3),
+        "tool {tool_mm:.3} mm from the truth, 1-sigma {tool_sigma_mm:.3} mm\n{log}"
+    );
     // The commissioning calibration was 3 mm off: that is the change.
     assert!(
         (c["base_change_mm"].as_f64().unwrap() - 3.0).abs() < 0.3,

@@ -14,6 +14,7 @@
 pub mod adjust;
 pub mod held_out;
 pub mod model;
+pub mod view_picker;
 
 use nalgebra::{DMatrix, Vector3};
 
