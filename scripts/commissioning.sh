@@ -121,6 +121,9 @@ echo "(the rendered cell's truth: $(tr -d '\n ' < path-source/truth.json | cut -
 
 step "5. Thresholds the views can hold (check-config --watch)"
 $cw check-config cell.toml --watch 30
+# As the check says: the threshold goes to at least 5 times the filtered noise.
+sed -i 's/^threshold_mm = 1.0$/threshold_mm = 2.5/' cell.toml
+echo "(threshold_mm raised to 2.5 in cell.toml)"
 
 step "6. Watch (run): fixture-a is pushed 3 mm at 25 s of the rendered cell"
 $cw run --config cell.toml --exit-at-end 2>&1 | grep -E "moved|established|stopped|watching" || true
