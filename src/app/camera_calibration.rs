@@ -56,6 +56,24 @@ pub fn plane_from_rig(rig: &Rig) -> Pose {
     pose_from_parts(&rotation, &(-(rotation * m.corners_mm[0])))
 }
 
+/// Appends one marker's corners (`corners_mm` in the rig, `pixels` where they were seen) as
+/// board corners in the board's plane (z = 0), as every view of the board is formed.
+pub fn push_board_corners(
+    corners: &mut Vec<BoardCorner>,
+    corners_mm: &[nalgebra::Vector3<f64>; 4],
+    pixels: &[[f64; 2]; 4],
+    plane_from_rig: &Pose,
+) {
+    for (p, q) in corners_mm.iter().zip(pixels) {
+        let mut board_mm = (plane_from_rig * nalgebra::Point3::from(*p)).coords;
+        board_mm.z = 0.0;
+        corners.push(BoardCorner {
+            board_mm,
+            pixel: *q,
+        });
+    }
+}
+
 /// The board's corners found in `image` by `detector`, in the board's plane (with
 /// `require_refined`, only markers whose edge fit succeeded); `Err(reason)` when fewer than
 /// [`MIN_MARKERS_PER_VIEW`] such markers were found.
@@ -83,14 +101,7 @@ fn view_of(
             continue;
         }
         markers += 1;
-        for (p, q) in m.corners_mm.iter().zip(&d.corners_px) {
-            let mut board_mm = (plane_from_rig * nalgebra::Point3::from(*p)).coords;
-            board_mm.z = 0.0;
-            corners.push(BoardCorner {
-                board_mm,
-                pixel: *q,
-            });
-        }
+        push_board_corners(&mut corners, &m.corners_mm, &d.corners_px, plane_from_rig);
     }
     if markers < MIN_MARKERS_PER_VIEW {
         let skipped = if unrefined > 0 {

@@ -15,17 +15,15 @@
 use std::path::Path;
 use std::time::Instant;
 
-use nalgebra::Point3;
-
 use crate::app::camera_calibration::{
-    calibrate_camera_from_images, plane_from_rig, MIN_MARKERS_PER_VIEW,
+    calibrate_camera_from_images, plane_from_rig, push_board_corners, MIN_MARKERS_PER_VIEW,
 };
 use crate::app::run::open_source;
 use crate::app::service::StopSignal;
 use crate::calibrate::intrinsics::view_picker::{
     coverage_unmet, precision_unmet, Decision, SeenMarker, ViewPicker, ViewSpot,
 };
-use crate::calibrate::intrinsics::{self, BoardCorner, DistortionModel, IntrinsicsOptions, View};
+use crate::calibrate::intrinsics::{self, DistortionModel, IntrinsicsOptions, View};
 use crate::capture::sim::SharedJoints;
 use crate::config::run::RunConfig;
 use crate::geometry::Pose;
@@ -226,14 +224,8 @@ fn prepare_dir(dir: &Path) -> Result<(), LiveViewsError> {
 fn board_view(seen: &[SeenMarker], board: &Rig, plane_from_rig: &Pose, path: &Path) -> View {
     let mut corners = Vec::with_capacity(4 * seen.len());
     for (id, pixels) in seen {
-        let Some(m) = board.marker(*id) else { continue };
-        for (p, q) in m.corners_mm.iter().zip(pixels) {
-            let mut board_mm = (plane_from_rig * Point3::from(*p)).coords;
-            board_mm.z = 0.0;
-            corners.push(BoardCorner {
-                board_mm,
-                pixel: *q,
-            });
+        if let Some(m) = board.marker(*id) {
+            push_board_corners(&mut corners, &m.corners_mm, pixels, plane_from_rig);
         }
     }
     View {
