@@ -69,7 +69,7 @@ step_tools() {
   local packages=(gcc-aarch64-linux-gnu g++-aarch64-linux-gnu qemu-user-static file clang libclang-dev)
   local missing=() p
   for p in "${packages[@]}"; do
-    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+    [ "$(dpkg-query -W -f='${Status}' "$p" 2>/dev/null || true)" = "install ok installed" ] || missing+=("$p")
   done
   if [ ${#missing[@]} -gt 0 ]; then
     say "installing host tools: ${missing[*]}"
@@ -77,7 +77,8 @@ step_tools() {
     DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq "${missing[@]}" >/dev/null
   fi
   command -v rustup >/dev/null || die "rustup is needed to add the Rust target $target (Debian 12's own Rust, 1.63, is older than cellwatch's rust-version)"
-  if ! rustup target list --installed | grep -qx "$target"; then
+  # grep reads all of rustup's list (no -q): under pipefail an early quit can fail the pipe.
+  if ! rustup target list --installed | grep -x "$target" >/dev/null; then
     say "adding the Rust target $target"
     rustup target add "$target" || die "rustup could not download the standard library for $target.
   It must match the toolchain exactly ($(rustc --version)); Debian's libstd-rust-dev:arm64 is
@@ -268,7 +269,7 @@ PY
 
 step_native_check() {
   say "native build after the cross build: cargo build --release (host OpenCV must be intact)"
-  dpkg-query -W -f='${Status}\n' libopencv-dev 2>/dev/null | grep -q "install ok installed" \
+  [ "$(dpkg-query -W -f='${Status}' libopencv-dev 2>/dev/null || true)" = "install ok installed" ] \
     || die "the host's libopencv-dev is not installed any more"
   local arm64_installed
   arm64_installed=$(dpkg-query -W -f='${Architecture}\n' 2>/dev/null | grep -c '^arm64$' || true)

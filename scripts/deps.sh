@@ -8,7 +8,8 @@ set -euo pipefail
 packages=(pkg-config clang libclang-dev libopencv-dev libopencv-contrib-dev mosquitto mosquitto-clients openssl systemd libcamera-dev v4l-utils)
 missing=()
 for p in "${packages[@]}"; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  # Compared, not piped into `grep -q`: under pipefail a grep that quits early can fail the pipe.
+  [ "$(dpkg-query -W -f='${Status}' "$p" 2>/dev/null || true)" = "install ok installed" ] || missing+=("$p")
 done
 if [ ${#missing[@]} -gt 0 ]; then
   echo "installing: ${missing[*]}"

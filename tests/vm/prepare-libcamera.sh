@@ -10,7 +10,9 @@ set -euo pipefail
 share=$CELLWATCH_VM_SHARE
 here=$(cd "$(dirname "$0")" && pwd)
 bash "$here/prepare-uvc.sh"
-if ! ldd "$share/bin/cellwatch" | grep -q 'libcamera\.so'; then
+# grep reads all of ldd's output (no -q): under pipefail a grep that quits at the first match
+# leaves ldd writing into a closed pipe, and the SIGPIPE fails the check at random.
+if ! ldd "$share/bin/cellwatch" | grep 'libcamera\.so' >/dev/null; then
   echo "prepare-libcamera: $CELLWATCH_TARGET/debug/cellwatch is built without the libcamera feature (cargo build --profile test --features libcamera --bin cellwatch --examples)" >&2
   exit 1
 fi
@@ -18,7 +20,7 @@ fi
 port=""
 for _ in $(seq 50); do
   p=$((20000 + RANDOM % 20000))
-  if ! ss -Htln "sport = :$p" | grep -q .; then port=$p; break; fi
+  if [ -z "$(ss -Htln "sport = :$p")" ]; then port=$p; break; fi
 done
 [ -n "$port" ] || { echo "prepare-libcamera: no free loopback port" >&2; exit 1; }
 echo "$port" >"$share/usbredir-port"
