@@ -41,6 +41,7 @@ pub mod report;
 pub mod robot;
 pub mod sim;
 pub mod solve;
+pub mod sparkplug;
 pub mod store;
 pub mod time;
 pub mod vision;

@@ -15,6 +15,7 @@ use std::collections::VecDeque;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use crate::app::sparkplug_edge::SparkplugEdge;
 use crate::appliance::{
     ApplianceCore, ApplianceOptions, CalibrationSummary, CoreError, Effect, LogLevel, Now,
     PendingEvent, Qos, Restored, StoreKind,
@@ -63,6 +64,8 @@ pub struct Appliance {
     events_topic: String,
     recent_events: VecDeque<String>,
     events_raised: u64,
+    /// The Sparkplug B edge node (`[sparkplug]`): a second view of the same cell.
+    sparkplug: Option<SparkplugEdge>,
 }
 
 impl std::fmt::Debug for Appliance {
@@ -141,6 +144,7 @@ impl Appliance {
             events_topic,
             recent_events: VecDeque::new(),
             events_raised: 0,
+            sparkplug: None,
         };
         app.carry_out();
         Ok(app)
@@ -151,11 +155,25 @@ impl Appliance {
         &self.core
     }
 
+    /// Adds the Sparkplug B edge node: from now on it sees every step and event.
+    pub fn attach_sparkplug(&mut self, edge: SparkplugEdge) {
+        self.sparkplug = Some(edge);
+        self.update_sparkplug();
+    }
+
     /// Runs one input on the core and carries out what it decided.
     pub fn step<R>(&mut self, input: impl FnOnce(&mut ApplianceCore) -> R) -> R {
         let result = input(&mut self.core);
         self.carry_out();
+        self.update_sparkplug();
         result
+    }
+
+    /// The edge node's metrics follow the core (it reports what changed).
+    fn update_sparkplug(&mut self) {
+        if let Some(sp) = &mut self.sparkplug {
+            sp.update(&self.core, unix_now_s());
+        }
     }
 
     /// The last events raised since start (their JSON payloads, oldest first; at most
@@ -215,6 +233,9 @@ impl Appliance {
                 payload,
             } => {
                 if topic == self.events_topic {
+                    if let Some(sp) = &mut self.sparkplug {
+                        sp.on_event(&payload, unix_now_s());
+                    }
                     self.events_raised += 1;
                     if self.recent_events.len() == RECENT_EVENTS {
                         self.recent_events.pop_front();
@@ -277,9 +298,16 @@ impl Appliance {
                     log(LogLevel::Info, &format!("connected to {}", link.url()));
                 }
             }
-            self.step(|core| core.on_link_event(now, event))?;
+            // Not `step`: the edge node is updated once after the batch, not per message.
+            let handled = self.core.on_link_event(now, event);
+            self.carry_out();
+            handled?;
             wait = Duration::ZERO;
         }
+        if let Some(sp) = &mut self.sparkplug {
+            sp.service(unix_now_s(), LINK_EVENTS_PER_SERVICE);
+        }
+        self.update_sparkplug();
         Ok(())
     }
 
@@ -303,6 +331,9 @@ impl Appliance {
     /// A clean stop: `offline` (retained), then the link is closed.
     pub fn shutdown(mut self, now: Now) {
         self.step(|core| core.stop(now));
+        if let Some(sp) = self.sparkplug.take() {
+            sp.stop(unix_now_s());
+        }
         if let Some(link) = self.link.take() {
             link.stop(Duration::from_secs(2));
         }

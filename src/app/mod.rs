@@ -15,4 +15,5 @@ pub mod record;
 pub mod robot_cell;
 pub mod run;
 pub mod service;
+pub mod sparkplug_edge;
 pub mod watch_check;

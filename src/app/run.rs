@@ -33,7 +33,7 @@ use crate::config::run::RunConfig;
 use crate::geometry::Pose;
 use crate::hw::gpiocdev::{GpioButton, GpioLed};
 use crate::monitor::View;
-use crate::mqtt::link::{read_pem, LinkOptions, MqttLink, TlsFiles};
+use crate::mqtt::link::{read_pem, LinkOptions, MqttLink, TlsFiles, Will};
 use crate::protocol::recalibration::RecalibrationOptions;
 use crate::protocol::stillness::RigView;
 use crate::publish::requests::CommandAuth;
@@ -259,8 +259,9 @@ fn link_options(
             credentials: m.credentials.clone(),
             tls,
             keep_alive: Duration::from_secs(15),
-            last_will: Some((topics.available(), "offline".into())),
+            last_will: Some(Will::fixed(topics.available(), b"offline", true)),
             queue: 1024,
+            drop_unsent_on_disconnect: false,
         },
         auth,
     )))
@@ -547,7 +548,10 @@ impl LoopClock {
         LoopClock {
             started: Instant::now(),
             live: config.camera.source().is_live()
-                || (config.camera.is_sim() && config.robot.is_some()),
+                || (config.camera.is_sim() && config.robot.is_some())
+                || matches!(config.camera.source(),
+                    crate::capture::CameraSourceSpec::Sim(crate::capture::spec::SimScenario::File(p))
+                        if crate::capture::open::scenario_asks_for_real_time(p)),
             fps: config.camera.fps(),
             recorded_s,
             monitor_s: 0.0,
@@ -600,14 +604,24 @@ pub fn run_with_controls(
             }
             _ => RunError::Setup(e.to_string()),
         })?;
-    let (link, auth) = match link_options(config)? {
-        None => (None, None),
+    let (link, auth, sparkplug) = match link_options(config)? {
+        None => (None, None, None),
         Some((opts, auth)) => {
+            let sparkplug = match &config.sparkplug {
+                None => None,
+                Some(sp) => Some(
+                    crate::app::sparkplug_edge::SparkplugEdge::start(config, sp, &opts)
+                        .map_err(RunError::Setup)?,
+                ),
+            };
             let link = MqttLink::start(opts).map_err(|e| RunError::Setup(e.to_string()))?;
-            (Some(link), auth)
+            (Some(link), auth, sparkplug)
         }
     };
     let mut app = Appliance::open(&config.state_dir, appliance_options(config), link, auth)?;
+    if let Some(edge) = sparkplug {
+        app.attach_sparkplug(edge);
+    }
     let mut service = Service::from_env();
     import_calibration_file(config, &mut app)?;
     let mut controls = match controls {

@@ -284,6 +284,43 @@ impl ApplianceCore {
         self.publish_json(topic, &payload, true);
     }
 
+    /// Each component's state as `…/component/<name>/state` says it now (None while the
+    /// monitor has none), in config order: what a second view of the cell (Sparkplug) shows.
+    pub fn component_payloads(&self) -> Vec<(String, Option<ComponentStatePayload>)> {
+        (0..self.monitor.component_count())
+            .filter_map(|i| {
+                let spec = self.monitor.spec(i)?;
+                let payload = self.monitor.state(i).map(|state| {
+                    let mut p = ComponentStatePayload::new(
+                        &state,
+                        spec.threshold_mm,
+                        spec.threshold_deg,
+                        self.now.unix_s,
+                    );
+                    p.note = self.component_note(i);
+                    p
+                });
+                Some((spec.name.clone(), payload))
+            })
+            .collect()
+    }
+
+    /// With the robot watched: `…/robot/state` as it says it now, None before the first still
+    /// stop; None without a robot watch.
+    pub fn robot_payload(&self) -> Option<Option<RobotStatePayload>> {
+        let options = self.options.robot_watch.as_ref()?;
+        Some(self.robot.as_ref().and_then(|watch| {
+            (watch.state().stops > 0).then(|| {
+                RobotStatePayload::new(
+                    watch.state(),
+                    options.threshold_mm,
+                    options.threshold_deg,
+                    self.now.unix_s,
+                )
+            })
+        }))
+    }
+
     /// The `ts` of now, RFC 3339.
     pub(super) fn ts(&self) -> String {
         rfc3339(self.now.unix_s)

@@ -114,9 +114,12 @@ fn open_scenario(
     let source = ScenarioSource::with_joints(renderer, &name, setup.joints.clone());
     // A caller with a robot drives the rendered one from its live joint feed: the scene then
     // keeps the robot's clock (real time), as the run loop's monitor clock does.
-    let source = Box::new(match setup.robot {
-        Some(_) => source.follow_real_time(),
-        None => source,
+    // So does a scenario that asks for it (`real_time = true`).
+    let real_time = setup.robot.is_some() || source.renderer().scenario().real_time;
+    let source = Box::new(if real_time {
+        source.follow_real_time()
+    } else {
+        source
     });
     Ok(Box::new(RenderThread::spawn(source)?))
 }
@@ -142,4 +145,14 @@ fn open_libcamera(
             message: "this build has no libcamera support: build with --features libcamera".into(),
         })
     }
+}
+
+/// Whether the `sim:` scenario file asks for the wall clock (`real_time = true`), for the run
+/// loop's clock; a file that cannot be read says no here (opening it says why).
+pub fn scenario_asks_for_real_time(path: &Path) -> bool {
+    crate::store::read_file::read_text(path)
+        .ok()
+        .and_then(|text| text.parse::<toml::Table>().ok())
+        .and_then(|t| t.get("real_time").and_then(toml::Value::as_bool))
+        .unwrap_or(false)
 }

@@ -62,7 +62,8 @@ impl ScenarioSource {
     /// caller that drives that robot from a live joint feed. Without a robot, frames stay at
     /// n / fps.
     pub fn follow_real_time(mut self) -> ScenarioSource {
-        if self.renderer.scenario().robot.is_some() {
+        let scenario = self.renderer.scenario();
+        if scenario.robot.is_some() || scenario.real_time {
             self.clock = SceneClock::RealTime(None);
         }
         self

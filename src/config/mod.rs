@@ -23,6 +23,7 @@ pub mod mqtt;
 pub mod robot_cell;
 pub mod run;
 pub mod sections;
+pub mod sparkplug;
 pub mod web;
 
 use std::path::{Path, PathBuf};

@@ -82,6 +82,7 @@ use super::sections::{
     self, ButtonConfig, CameraConfig, LedConfig, RawBoardRef, RawButton, RawCamera, RawJoints,
     RawLed, RigSet,
 };
+use super::sparkplug::{sparkplug, RawSparkplug, SparkplugConfig};
 use super::web::{web, RawWeb, WebConfig};
 use super::{ConfigError, ConfigFile, MeasureConfig};
 use crate::monitor::{ComponentSpec, MonitorOptions};
@@ -112,6 +113,7 @@ struct RawRunFile {
     button: Option<RawButton>,
     led: Option<RawLed>,
     web: Option<RawWeb>,
+    sparkplug: Option<RawSparkplug>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -166,6 +168,8 @@ pub struct RunConfig {
     pub robot: Option<RobotSetup>,
     /// `[web]`: the live view; `None`: off.
     pub web: Option<WebConfig>,
+    /// `[sparkplug]`: the Sparkplug B edge node; `None`: off.
+    pub sparkplug: Option<SparkplugConfig>,
 }
 
 fn valid_topic_level(s: &str) -> bool {
@@ -338,6 +342,7 @@ impl RunConfig {
         let button = sections::button(&cfg, raw.button.as_ref())?;
         let led = sections::led(&cfg, raw.led.as_ref(), button.as_ref())?;
         let web = web(&cfg, raw.web.as_ref())?;
+        let sparkplug = sparkplug(&cfg, raw.sparkplug.as_ref(), &device_id, mqtt.is_some())?;
         Ok(RunConfig {
             file: cfg,
             device_id,
@@ -359,6 +364,7 @@ impl RunConfig {
             led,
             robot,
             web,
+            sparkplug,
         })
     }
 
@@ -429,6 +435,22 @@ impl RunConfig {
                 }
             )),
             None => s.push_str("mqtt: none (events are logged only)\n"),
+        }
+        if let Some(sp) = &self.sparkplug {
+            s.push_str(&format!(
+                "sparkplug: edge node {}/{} on {}{}, numbers at most every {} s, {} messages kept in an outage\n",
+                sp.group_id,
+                sp.edge_node_id,
+                sp.url
+                    .as_ref()
+                    .or(self.mqtt.as_ref().map(|m| &m.url))
+                    .map_or_else(String::new, ToString::to_string),
+                sp.primary_host_id
+                    .as_ref()
+                    .map_or_else(String::new, |h| format!(", primary host {h}")),
+                sp.data_interval_s,
+                sp.history
+            ));
         }
         if let Some(r) = &self.robot {
             s.push_str(&format!(
@@ -738,5 +760,41 @@ pub(crate) mod tests {
             "{GOOD}username = \"u\"\npassword_file = \"missing.pw\"\n"
         ));
         assert!(e.contains("no such file"), "{e}");
+    }
+
+    #[test]
+    fn sparkplug_is_checked_key_by_key() {
+        let with = |table: &str| format!("{GOOD}[sparkplug]\n{table}");
+        let sp =
+            RunConfig::from_toml_str(&with("group_id = \"plant-1\"\n"), &dir().join("run.toml"))
+                .unwrap()
+                .sparkplug
+                .unwrap();
+        assert_eq!(
+            (
+                sp.edge_node_id.as_str(),
+                sp.data_interval_s,
+                sp.history,
+                sp.url.is_none()
+            ),
+            ("cell-a", 10.0, 10_000, true),
+            "defaults: the device id, 10 s, 10000 messages, the [mqtt] broker"
+        );
+        assert!(err(&with("")).contains("[sparkplug] group_id"));
+        let e = err(&with("group_id = \"plant/1\"\n"));
+        assert!(
+            e.contains("[sparkplug] group_id") && e.contains("'/'"),
+            "{e}"
+        );
+        assert!(err(&with("group_id = 3\n")).contains("a string"));
+        assert!(err(&with("group_id = \"p\"\nhistory = 0\n")).contains("[sparkplug] history"));
+        assert!(err(&with("group_id = \"p\"\nurl = \"tcp://x\"\n")).contains("[sparkplug] url"));
+        assert!(
+            err(&with("group_id = \"p\"\ndata_interval_s = -1.0\n")).contains("data_interval_s")
+        );
+        assert!(err(&with("group_id = \"p\"\nhost = \"x\"\n")).contains("host"));
+        let no_mqtt = GOOD.split("[mqtt]").next().unwrap();
+        let e = err(&format!("{no_mqtt}[sparkplug]\ngroup_id = \"p\"\n"));
+        assert!(e.contains("needs [mqtt]"), "{e}");
     }
 }

@@ -5,8 +5,13 @@
 //!
 //! - `mqtt://host[:port]` (1883) or `mqtts://host[:port]` (8883, TLS with a CA file, client
 //!   certificate optional), username and password optional;
-//! - the last will is `offline` on `…/available` (retained, QoS 1), so the broker says so when
-//!   the box dies;
+//! - the last will (QoS 1) is the caller's: `offline` on `…/available` (retained) for the
+//!   plain topics, so the broker says so when the box dies; a Sparkplug NDEATH, whose payload
+//!   changes with every CONNECT ([`Will::payload`] is asked for each one, numbered from 0,
+//!   and [`MqttLink::connection_number`] tells which one the current connection is);
+//! - a session-scoped link (`drop_unsent_on_disconnect`, Sparkplug's) forgets what was not
+//!   sent when a connection ends: a message of the old session (its `seq`) must not follow
+//!   the new session's births;
 //! - reconnects with exponential backoff (0.5 s doubling to 30 s, reset once connected), each
 //!   attempt and loss reported as [`LinkEvent::Disconnected`] with its reason;
 //! - [`LinkEvent::Sent`] reports the packet id of each publish in the order they were
@@ -16,16 +21,54 @@
 //! Must not touch: topics and payloads (`crate::publish`), the outbox's files (`crate::store`).
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
 use crate::time::Backoff;
-use rumqttc::{
-    Client, Event, LastWill, MqttOptions, Outgoing, Packet, QoS, TlsConfiguration, Transport,
-};
+use rumqttc::{Client, Event, MqttOptions, Outgoing, Packet, QoS, TlsConfiguration, Transport};
+
+/// The last will of a link's connections, published by the broker at QoS 1 when a
+/// connection dies without a clean disconnect.
+#[derive(Clone)]
+pub struct Will {
+    pub topic: String,
+    /// The payload of the will for the link's n-th CONNECT (n from 0).
+    pub payload: Arc<dyn Fn(u64) -> Vec<u8> + Send + Sync>,
+    pub retain: bool,
+}
+
+impl Will {
+    /// The same payload for every connection.
+    pub fn fixed(topic: String, payload: &[u8], retain: bool) -> Will {
+        let bytes = payload.to_vec();
+        Will {
+            topic,
+            payload: Arc::new(move |_| bytes.clone()),
+            retain,
+        }
+    }
+
+    fn for_connect(&self, n: u64) -> rumqttc::LastWill {
+        rumqttc::LastWill::new(
+            self.topic.clone(),
+            (self.payload)(n),
+            QoS::AtLeastOnce,
+            self.retain,
+        )
+    }
+}
+
+impl std::fmt::Debug for Will {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Will")
+            .field("topic", &self.topic)
+            .field("retain", &self.retain)
+            .finish()
+    }
+}
 
 /// Where the broker is: `mqtt://HOST[:PORT]` or `mqtts://HOST[:PORT]`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -103,10 +146,12 @@ pub struct LinkOptions {
     /// Required for `mqtts://`.
     pub tls: Option<TlsFiles>,
     pub keep_alive: Duration,
-    /// (topic, payload) published retained at QoS 1 by the broker when the link dies.
-    pub last_will: Option<(String, String)>,
+    /// What the broker publishes when a connection dies.
+    pub last_will: Option<Will>,
     /// Requests queued towards the event loop before `publish` reports the queue full.
     pub queue: usize,
+    /// Forget unsent publishes when a connection ends (see the module docs).
+    pub drop_unsent_on_disconnect: bool,
 }
 
 /// What the link reports: the appliance core's vocabulary, so it hands events on as they are.
@@ -140,6 +185,7 @@ pub struct MqttLink {
     client: Client,
     events: Receiver<LinkEvent>,
     stop: Arc<AtomicBool>,
+    connection_number: Arc<AtomicU64>,
     thread: Option<JoinHandle<()>>,
     url: String,
 }
@@ -181,13 +227,8 @@ impl MqttLink {
         if let Some((user, pass)) = &opts.credentials {
             mqtt.set_credentials(user.clone(), pass.clone());
         }
-        if let Some((topic, payload)) = &opts.last_will {
-            mqtt.set_last_will(LastWill::new(
-                topic.clone(),
-                payload.clone(),
-                QoS::AtLeastOnce,
-                true,
-            ));
+        if let Some(will) = &opts.last_will {
+            mqtt.set_last_will(will.for_connect(0));
         }
         match (opts.url.tls, &opts.tls) {
             (true, Some(files)) => {
@@ -216,11 +257,15 @@ impl MqttLink {
         let (tx, rx) = mpsc::sync_channel(EVENTS_QUEUED);
         let stop = Arc::new(AtomicBool::new(false));
         let stop_thread = stop.clone();
+        let connection_number = Arc::new(AtomicU64::new(0));
+        let number_thread = connection_number.clone();
+        let will = opts.last_will.clone();
+        let drop_unsent = opts.drop_unsent_on_disconnect;
         let thread = std::thread::Builder::new()
             .name("mqtt-link".into())
             .spawn(move || {
                 let mut backoff = Backoff::new(Duration::from_millis(500), Duration::from_secs(30));
-                for event in connection.iter() {
+                while let Ok(event) = connection.recv() {
                     if stop_thread.load(Ordering::Relaxed) {
                         // Keep driving until the disconnect has gone out, then leave.
                         if matches!(event, Ok(Event::Outgoing(Outgoing::Disconnect)) | Err(_)) {
@@ -249,6 +294,17 @@ impl MqttLink {
                                 break;
                             }
                             let reason = describe_connection_error(&e);
+                            // The next attempt is another CONNECT: its will may differ.
+                            let next = number_thread.fetch_add(1, Ordering::SeqCst) + 1;
+                            if let Some(w) = &will {
+                                connection
+                                    .eventloop
+                                    .mqtt_options
+                                    .set_last_will(w.for_connect(next));
+                            }
+                            if drop_unsent {
+                                connection.eventloop.pending.clear();
+                            }
                             if tx.send(LinkEvent::Disconnected { reason }).is_err() {
                                 break;
                             }
@@ -274,6 +330,7 @@ impl MqttLink {
             client,
             events: rx,
             stop,
+            connection_number,
             thread: Some(thread),
             url,
         })
@@ -281,6 +338,12 @@ impl MqttLink {
 
     pub fn url(&self) -> &str {
         &self.url
+    }
+
+    /// The number of the link's current (or next) CONNECT, from 0: the `n` its will was made
+    /// for. Read it on [`LinkEvent::Connected`].
+    pub fn connection_number(&self) -> u64 {
+        self.connection_number.load(Ordering::SeqCst)
     }
 
     /// Queues a publish without blocking.

@@ -11,6 +11,8 @@
 //! seed = 1                   # sensor noise seed (default 1)
 //! noise_sigma = 2.0          # sensor noise, grey levels (default 2)
 //! supersampling = 2          # rays per pixel side (default 2: fast enough for 10 fps)
+//! real_time = false          # true: scene time is wall time since the first frame (as with a
+//!                            # [robot]), e.g. to watch a move happen during a broker outage
 //! camera_position_mm = [600.0, -500.0, 1000.0]   # in the world frame (default shown)
 //! camera_target_mm = [0.0, 0.0, 0.0]
 //!
@@ -103,6 +105,7 @@ struct RawScenario {
     #[serde(default)]
     light: Vec<RawLight>,
     robot: Option<RawRobot>,
+    real_time: Option<bool>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -203,6 +206,8 @@ pub struct Scenario {
     pub light: Vec<(f64, f64, f64)>,
     /// The robot standing in the cell, if the scenario has a `[robot]`.
     pub robot: Option<ScenarioRobot>,
+    /// `real_time = true`: the scene keeps the wall clock (`capture::scenario`).
+    pub real_time: bool,
 }
 
 /// A scenario's robot: its tool rig is drawn where the joints put it.
@@ -553,6 +558,7 @@ impl Scenario {
             hidden,
             light,
             robot,
+            real_time: raw.real_time.unwrap_or(false),
         })
     }
 

@@ -85,7 +85,12 @@ fn link(url: &str, id: &str) -> MqttLink {
         credentials: None,
         tls: None,
         keep_alive: Duration::from_secs(5),
-        last_will: Some(("cellwatch/cell-a/available".into(), "offline".into())),
+        last_will: Some(cellwatch::mqtt::link::Will::fixed(
+            "cellwatch/cell-a/available".into(),
+            b"offline",
+            true,
+        )),
+        drop_unsent_on_disconnect: false,
         queue: 256,
     })
     .unwrap()

@@ -25,6 +25,7 @@ mod report;
 mod run;
 mod run_moves;
 mod service_unit;
+mod sparkplug;
 mod steady_state;
 mod store_kill;
 mod support;

@@ -17,7 +17,12 @@ fn options(url: &str, id: &str) -> LinkOptions {
         credentials: None,
         tls: None,
         keep_alive: Duration::from_secs(5),
-        last_will: Some(("cellwatch/test/available".into(), "offline".into())),
+        last_will: Some(cellwatch::mqtt::link::Will::fixed(
+            "cellwatch/test/available".into(),
+            b"offline",
+            true,
+        )),
+        drop_unsent_on_disconnect: false,
         queue: 64,
     }
 }
