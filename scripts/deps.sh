@@ -5,7 +5,7 @@ set -euo pipefail
 
 # libcamera-dev: the `libcamera` cargo feature (libcamera:<index> cameras); v4l-utils:
 # v4l2-ctl, to list and inspect V4L2 cameras (v4l2:/dev/videoN).
-packages=(pkg-config clang libclang-dev libopencv-dev libopencv-contrib-dev mosquitto mosquitto-clients openssl systemd libcamera-dev v4l-utils)
+packages=(pkg-config clang libclang-dev libopencv-dev libopencv-contrib-dev mosquitto mosquitto-clients openssl systemd libcamera-dev v4l-utils python3-venv)
 missing=()
 for p in "${packages[@]}"; do
   # Compared, not piped into `grep -q`: under pipefail a grep that quits early can fail the pipe.

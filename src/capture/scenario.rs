@@ -6,7 +6,10 @@
 //! (the run loop sets them to its latest joint reading); before any, at the home joints.
 //! Such a cell follows a live robot ([`ScenarioSource::follow_real_time`]): its clock is then
 //! the seconds since its first frame, the robot's clock, not the frame count, so a move at
-//! `at_s` comes at that time however fast the frames are rendered and processed.
+//! `at_s` comes at that time however fast the frames are rendered and processed. A scenario
+//! with `real_time = true` keeps that clock without a robot, and its frames come at its fps
+//! on the wall clock, as a camera's do (the source waits for each frame's time), so a fleet of
+//! rendered boxes costs what its frame rate asks.
 //!
 //! Must not touch: detection, the monitor.
 
@@ -109,10 +112,25 @@ impl FrameSource for ScenarioSource {
         if ended {
             return Ok(None);
         }
+        let scenario = self.renderer.scenario();
+        let time_s = match (&self.clock, scenario.real_time) {
+            // As a camera: frame n no earlier than n / fps after the first one.
+            (SceneClock::RealTime(Some(started)), true) => {
+                let due_s = self.next as f64 / scenario.fps;
+                let now_s = started.elapsed().as_secs_f64();
+                if due_s > now_s {
+                    std::thread::sleep(std::time::Duration::from_secs_f64(due_s - now_s));
+                }
+                started.elapsed().as_secs_f64()
+            }
+            _ => time_s,
+        };
         let rendered = if self.renderer.scenario().robot.is_some() {
             self.joints.read_into(&mut self.q_rad);
             self.renderer
                 .render_at_time(self.next, time_s, Some(&self.q_rad))
+        } else if matches!(self.clock, SceneClock::RealTime(_)) {
+            self.renderer.render_at_time(self.next, time_s, None)
         } else {
             self.renderer.render(self.next)
         };
@@ -205,6 +223,19 @@ mod tests {
         let mut src = src.follow_real_time();
         assert!(src.next_frame().unwrap().is_some());
         assert!(src.next_frame().unwrap().is_none());
+    }
+
+    #[test]
+    fn a_real_time_scenario_comes_at_its_fps_and_shows_the_scene_at_wall_time() {
+        // 10 fps: frames 0..4 take at least 0.3 s, as a camera's would.
+        let (src, _) = source_with(false, "fps = 10.0\nreal_time = true\n");
+        let mut src = src.follow_real_time();
+        let started = Instant::now();
+        for _ in 0..4 {
+            assert!(src.next_frame().unwrap().is_some());
+        }
+        let took_s = started.elapsed().as_secs_f64();
+        assert!(took_s >= 0.29, "4 frames at 10 fps in {took_s} s");
     }
 
     #[test]

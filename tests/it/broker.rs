@@ -138,6 +138,29 @@ impl Broker {
         Broker::run(dir, conf, port)
     }
 
+    /// A plain broker on a free port whose config ends with `extra(port, dir)` (persistence,
+    /// a bridge, ...; `persistence false` unless `extra` sets it).
+    #[allow(dead_code)]
+    pub fn start_with(name: &str, extra: &dyn Fn(u16, &Path) -> String) -> Broker {
+        let dir = scratch_dir(name);
+        let port = free_port();
+        let conf = dir.join("mosquitto.conf");
+        let extra = extra(port, &dir);
+        // A broker started as root drops to the user `mosquitto`, which cannot write its
+        // persistence file into the test's directory: it stays root then.
+        let persistence = if extra.contains("persistence ") {
+            "user root\n"
+        } else {
+            "persistence false\n"
+        };
+        std::fs::write(
+            &conf,
+            format!("listener {port} 127.0.0.1\nallow_anonymous true\n{persistence}{extra}"),
+        )
+        .unwrap();
+        Broker::run(dir, conf, port)
+    }
+
     /// A TLS broker on a free port, with the server certificate of `ca`.
     pub fn start_tls(name: &str, ca: &TestCa) -> Broker {
         let dir = scratch_dir(name);
@@ -207,6 +230,25 @@ impl Broker {
         }
     }
 
+    /// Stops the broker as `systemctl stop` would (SIGTERM: it saves its persistence file).
+    #[allow(dead_code)]
+    pub fn stop_gracefully(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = Command::new("kill")
+                .args(["-TERM", &c.id().to_string()])
+                .status();
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = c.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
     /// Stops the broker (as an outage would).
     pub fn stop(&mut self) {
         if let Some(mut c) = self.child.take() {
@@ -247,6 +289,12 @@ pub struct Subscriber {
 impl Subscriber {
     /// Subscribes (QoS 1) and waits until the subscription is in place.
     pub fn start(port: u16, filter: &str) -> Subscriber {
+        Subscriber::start_as(port, filter, None)
+    }
+
+    /// [`Subscriber::start`] with a persistent session under `client_id` (`None`: a clean
+    /// session): a broker with persistence keeps what arrives while it is away.
+    pub fn start_as(port: u16, filter: &str, client_id: Option<&str>) -> Subscriber {
         assert!(
             Path::new(MOSQUITTO_SUB).exists(),
             "the MQTT tests need mosquitto_sub at {MOSQUITTO_SUB}: install the Debian package \
@@ -266,6 +314,10 @@ impl Subscriber {
                 "%r\t%t\t%p",
             ])
             .args(["-t", "cellwatch-test/subscriber-ready"])
+            .args(match client_id {
+                Some(id) => vec!["-c", "-i", id],
+                None => vec![],
+            })
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()

@@ -10,6 +10,7 @@ mod cameras;
 mod cli;
 mod corner_bound;
 mod dashboard;
+mod fleet;
 mod fuzz_regressions;
 mod holdout;
 mod hostile;
