@@ -7,6 +7,10 @@
 //!   problem sensor, from `…/state`;
 //! - with the robot watched, the robot base's `problem` and distance sensors, from
 //!   `…/robot/state`;
+//! - event entities (Home Assistant's `event` platform, from `…/events`) for the camera
+//!   (`camera_moved`), the world reference (`reference_moved`), the field recalibration
+//!   (`recalibrated`, `recalibration_failed`) and, with the robot watched, the robot base
+//!   (`robot_moved`, `returned`): each shows its last event with its distance and id;
 //! - a device trigger per event type and subject (`moved`/`returned`/`missing`/`found` per
 //!   component, `camera_moved`, `reference_moved`, `recalibrated`, `recalibration_failed` for
 //!   the cell, `robot_moved`/`returned` for the robot), matched on `…/events` by
@@ -80,7 +84,12 @@ struct EntityConfig {
     payload_on: Option<&'static str>,
     #[serde(skip_serializing_if = "Option::is_none")]
     payload_off: Option<&'static str>,
-    json_attributes_topic: String,
+    /// The `event` platform's event types.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    event_types: Option<Vec<&'static str>>,
+    /// None for event entities: their attributes come with each event.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    json_attributes_topic: Option<String>,
     availability_topic: String,
     payload_available: &'static str,
     payload_not_available: &'static str,
@@ -105,6 +114,23 @@ struct TriggerConfig {
 
 /// `<type>:<component>` of an event (`<type>:` for the cell's events, which name none).
 const EVENT_KEY_TEMPLATE: &str = "{{ value_json.type ~ ':' ~ (value_json.component or '') }}";
+
+/// An event entity's template: an event of one of `types` about `component` (`""`: the
+/// cell's, which name none) becomes `{"event_type", "id", "distance_mm", "angle_deg"}`; any
+/// other renders empty, which Home Assistant's MQTT event platform ignores.
+fn event_template(types: &[&str], component: &str) -> String {
+    let list = types
+        .iter()
+        .map(|t| format!("'{t}'"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    format!(
+        "{{% if value_json.type in [{list}] and (value_json.component or '') == '{component}' %}}\
+         {{\"event_type\": {{{{ value_json.type | tojson }}}}, \"id\": {{{{ value_json.id | tojson }}}}, \
+         \"distance_mm\": {{{{ value_json.distance_mm }}}}, \"angle_deg\": {{{{ value_json.angle_deg }}}}}}\
+         {{% endif %}}"
+    )
+}
 
 /// One retained discovery message.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,7 +196,8 @@ pub fn discovery_messages(
             options: None,
             payload_on: None,
             payload_off: None,
-            json_attributes_topic: state_topic,
+            event_types: None,
+            json_attributes_topic: Some(state_topic),
             availability_topic: topics.available(),
             payload_available: "online",
             payload_not_available: "offline",
@@ -240,6 +267,42 @@ pub fn discovery_messages(
             robot,
         );
         entity("sensor", "robot_distance", distance(d));
+    }
+    let mut events: Vec<(&str, &str, &[&'static str], &str)> = vec![
+        ("camera", "camera", &["camera_moved"], ""),
+        (
+            "world_reference",
+            "world reference",
+            &["reference_moved"],
+            "",
+        ),
+        (
+            "recalibration",
+            "field recalibration",
+            &["recalibrated", "recalibration_failed"],
+            "",
+        ),
+    ];
+    if watched.robot {
+        events.push((
+            "robot_base",
+            "robot base",
+            &["robot_moved", "returned"],
+            "robot",
+        ));
+    }
+    for (object, name, types, component) in events {
+        let e = base("event", object, name.to_string(), topics.events());
+        entity(
+            "event",
+            object,
+            EntityConfig {
+                value_template: event_template(types, component),
+                event_types: Some(types.to_vec()),
+                json_attributes_topic: None,
+                ..e
+            },
+        );
     }
     let mut triggers: Vec<(&str, String)> = Vec::new();
     for component in watched.components {
@@ -347,7 +410,19 @@ mod tests {
             "{{ 'ON' if value_json.state == 'fault' else 'OFF' }}"
         );
         assert!(!m.iter().any(|(t, _)| t.contains("robot")));
+        let c = on(&m, "homeassistant/event/cell_a/camera/config");
+        assert_eq!(c["event_types"], serde_json::json!(["camera_moved"]));
+        assert_eq!(c["state_topic"], "cellwatch/cell a/events");
+        assert!(c.get("json_attributes_topic").is_none());
+        assert_eq!(c["default_entity_id"], "event.cellwatch_cell_a_camera");
+        on(&m, "homeassistant/event/cell_a/world_reference/config");
+        on(&m, "homeassistant/event/cell_a/recalibration/config");
         let r = messages(true);
+        let rb = on(&r, "homeassistant/event/cell_a/robot_base/config");
+        assert_eq!(
+            rb["event_types"],
+            serde_json::json!(["robot_moved", "returned"])
+        );
         let p = on(
             &r,
             "homeassistant/binary_sensor/cell_a/robot_problem/config",
@@ -400,6 +475,14 @@ mod tests {
             let required: &[&str] = match platform {
                 "sensor" | "binary_sensor" => &[
                     "state_topic",
+                    "unique_id",
+                    "default_entity_id",
+                    "device",
+                    "origin",
+                ],
+                "event" => &[
+                    "state_topic",
+                    "event_types",
                     "unique_id",
                     "default_entity_id",
                     "device",

@@ -59,10 +59,19 @@ fn events_of(messages: &[Received]) -> Vec<(String, Value)> {
         .collect()
 }
 
-fn wait_until(what: &str, timeout: Duration, mut done: impl FnMut() -> bool, context: &dyn Fn() -> String) {
+fn wait_until(
+    what: &str,
+    timeout: Duration,
+    mut done: impl FnMut() -> bool,
+    context: &dyn Fn() -> String,
+) {
     let deadline = Instant::now() + timeout;
     while !done() {
-        assert!(Instant::now() < deadline, "{what} not within {timeout:?}\n{}", context());
+        assert!(
+            Instant::now() < deadline,
+            "{what} not within {timeout:?}\n{}",
+            context()
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
 }
@@ -70,7 +79,10 @@ fn wait_until(what: &str, timeout: Duration, mut done: impl FnMut() -> bool, con
 #[test]
 fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk_or_loss() {
     let mut central = Broker::start_with("fleet_central", &|_, dir| {
-        format!("persistence true\npersistence_location {}/\n", dir.display())
+        format!(
+            "persistence true\npersistence_location {}/\n",
+            dir.display()
+        )
     });
     let central_port = central.port;
     let edge = Broker::start_with("fleet_edge", &|_, dir| {
@@ -92,7 +104,13 @@ fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk
         let log = dir.join("run.log");
         // Niced: eight renderers must not starve the tests running beside this one.
         let child = Command::new("nice")
-            .args(["-n", "10", env!("CARGO_BIN_EXE_cellwatch"), "run", "--config"])
+            .args([
+                "-n",
+                "10",
+                env!("CARGO_BIN_EXE_cellwatch"),
+                "run",
+                "--config",
+            ])
             .arg(dir.join("run.toml"))
             .stdout(Stdio::null())
             .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
@@ -157,27 +175,54 @@ fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk
     // A request to box-3 at the central broker: box-3 answers, no other box does.
     let before = consumer.messages().len();
     let status = Command::new("/usr/bin/mosquitto_pub")
-        .args(["-h", "127.0.0.1", "-p", &central_port.to_string(), "-q", "1"])
-        .args(["-t", "cellwatch/box-3/request/status", "-m", r#"{"request_id":"fleet-1"}"#])
+        .args([
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &central_port.to_string(),
+            "-q",
+            "1",
+        ])
+        .args([
+            "-t",
+            "cellwatch/box-3/request/status",
+            "-m",
+            r#"{"request_id":"fleet-1"}"#,
+        ])
         .status()
         .unwrap();
     assert!(status.success());
     let answer = consumer
-        .wait_for(|r| r.topic == "cellwatch/box-3/response/status", Duration::from_secs(20))
+        .wait_for(
+            |r| r.topic == "cellwatch/box-3/response/status",
+            Duration::from_secs(20),
+        )
         .unwrap_or_else(|| panic!("box-3 did not answer at the central broker\n{}", logs()));
-    assert!(answer.payload.contains(r#""request_id":"fleet-1""#), "{}", answer.payload);
+    assert!(
+        answer.payload.contains(r#""request_id":"fleet-1""#),
+        "{}",
+        answer.payload
+    );
     std::thread::sleep(Duration::from_secs(3));
     let responses: Vec<Received> = consumer.messages()[before..]
         .iter()
         .filter(|r| r.topic.contains("/response/"))
         .cloned()
         .collect();
-    assert_eq!(responses.len(), 1, "one answer, from box-3 only: {responses:#?}");
+    assert_eq!(
+        responses.len(),
+        1,
+        "one answer, from box-3 only: {responses:#?}"
+    );
 
     // Retained states at the central broker, as a newcomer reads them.
     let newcomer = Subscriber::start(central_port, "cellwatch/+/component/+/state");
     std::thread::sleep(Duration::from_secs(2));
-    let retained: Vec<Received> = newcomer.messages().into_iter().filter(|r| r.retained).collect();
+    let retained: Vec<Received> = newcomer
+        .messages()
+        .into_iter()
+        .filter(|r| r.retained)
+        .collect();
     for device in &devices {
         for (component, status) in [("fixture-a", "moved"), ("pallet", "ok")] {
             let topic = format!("cellwatch/{device}/component/{component}/state");
@@ -197,7 +242,10 @@ fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk
     let (_, _, killed) = runs.last_mut().unwrap();
     killed.kill().unwrap();
     let offline = consumer
-        .wait_for(|r| r.topic == "cellwatch/box-8/available" && r.payload == "offline", Duration::from_secs(30))
+        .wait_for(
+            |r| r.topic == "cellwatch/box-8/available" && r.payload == "offline",
+            Duration::from_secs(30),
+        )
         .is_some();
     assert!(offline, "box-8's will did not reach the central broker");
     std::thread::sleep(Duration::from_secs(2));
@@ -208,7 +256,9 @@ fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk
         .collect();
     assert_eq!(offlines, ["cellwatch/box-8/available"]);
     for (_, _, run) in runs.iter_mut().take(BOXES - 1) {
-        let _ = Command::new("kill").args(["-TERM", &run.id().to_string()]).status();
+        let _ = Command::new("kill")
+            .args(["-TERM", &run.id().to_string()])
+            .status();
     }
     for (device, log, run) in runs.iter_mut().take(BOXES - 1) {
         let status = run.wait().unwrap();
@@ -232,14 +282,24 @@ fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk
         let mut parts = r.topic.split('/');
         assert_eq!(parts.next(), Some("cellwatch"), "{}", r.topic);
         let device = parts.next().unwrap();
-        assert!(devices.iter().any(|d| d == device), "a topic of no box: {}", r.topic);
+        assert!(
+            devices.iter().any(|d| d == device),
+            "a topic of no box: {}",
+            r.topic
+        );
         if let (Some("component"), Some(name)) = (parts.next(), parts.next()) {
             assert!(["fixture-a", "pallet"].contains(&name), "{}", r.topic);
         }
     }
     for device in &devices {
-        let ids: Vec<&String> = per_id.keys().filter(|id| id.starts_with(&format!("{device}-"))).collect();
-        assert!(ids.len() >= 3, "{device}: {ids:?} (two references and a move)");
+        let ids: Vec<&String> = per_id
+            .keys()
+            .filter(|id| id.starts_with(&format!("{device}-")))
+            .collect();
+        assert!(
+            ids.len() >= 3,
+            "{device}: {ids:?} (two references and a move)"
+        );
     }
     let unique = per_id.len();
     let received: usize = per_id.values().sum();
@@ -250,7 +310,10 @@ fn eight_boxes_on_a_bridged_edge_broker_reach_the_central_one_without_cross_talk
             "the edge broker never saw client cellwatch-{device}:\n{edge_log}"
         );
     }
-    assert!(!edge_log.contains("already connected"), "a client id was used twice:\n{edge_log}");
+    assert!(
+        !edge_log.contains("already connected"),
+        "a client id was used twice:\n{edge_log}"
+    );
     println!(
         "fleet: {BOXES} boxes, {unique} events by id at the central broker ({received} received, \
          {} duplicates dropped by id), the moves delivered {delivered_s:.1} s after the central \
