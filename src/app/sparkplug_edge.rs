@@ -111,6 +111,8 @@ impl SparkplugEdge {
             retain: false,
         });
         opts.drop_unsent_on_disconnect = true;
+        // After an outage the births and everything kept go out at once: the queue holds them.
+        opts.queue = base.queue.max(1024) + sp.history;
         let link = MqttLink::start(opts).map_err(|e| format!("[sparkplug]: {e}"))?;
         Ok(SparkplugEdge {
             node,

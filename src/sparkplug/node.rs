@@ -18,7 +18,9 @@
 //!   flagged `is_historical` with the time it was taken: a host files them as history and
 //!   keeps the births' values as the live ones.
 //! - **Commands.** NCMD `Node Control/Rebirth` true (by name or alias) publishes the births
-//!   again (same `bdSeq`, seq from 0). Other commands are refused in the log.
+//!   again (same `bdSeq`, seq from 0); one asked for within [`REBIRTH_MIN_INTERVAL_MS`] of
+//!   the last births is answered by those (a flood of commands costs no flood of births).
+//!   Other commands are refused in the log.
 
 use std::collections::VecDeque;
 
@@ -37,6 +39,11 @@ pub enum LogLevel {
 
 /// The metric a host sends (NCMD) to ask for the births again.
 pub const REBIRTH_METRIC: &str = "Node Control/Rebirth";
+/// Births again at most this often on command, ms.
+pub const REBIRTH_MIN_INTERVAL_MS: u64 = 1000;
+/// The log says coalesced rebirth commands at most this often, ms.
+const COALESCED_LOG_INTERVAL_MS: u64 = 60_000;
+
 /// The metric that ties an NBIRTH to its NDEATH.
 pub const BDSEQ_METRIC: &str = "bdSeq";
 
@@ -114,6 +121,10 @@ pub struct SparkplugNode {
     next_seq: u8,
     kept: VecDeque<Kept>,
     kept_dropped: u64,
+    /// When the last births went out, ms; rebirth commands coalesced since the last line.
+    last_birth_ms: Option<u64>,
+    coalesced: u64,
+    coalesced_logged_ms: Option<u64>,
     effects: Vec<NodeEffect>,
 }
 
@@ -203,6 +214,9 @@ impl SparkplugNode {
             next_seq: 0,
             kept: VecDeque::new(),
             kept_dropped: 0,
+            last_birth_ms: None,
+            coalesced: 0,
+            coalesced_logged_ms: None,
             effects: Vec::new(),
         })
     }
@@ -316,10 +330,30 @@ impl SparkplugNode {
                 || (m.name.is_none() && m.alias == Some(rebirth_alias));
             match (is_rebirth, &m.value) {
                 (true, Some(MetricValue::Boolean(true))) => {
-                    if self.connected && self.host_online {
-                        self.log(LogLevel::Info, "Sparkplug: rebirth asked for (NCMD)".into());
-                        self.birth(now_ms);
+                    if !(self.connected && self.host_online) {
+                        continue;
                     }
+                    let recent = self
+                        .last_birth_ms
+                        .is_some_and(|t| now_ms.saturating_sub(t) < REBIRTH_MIN_INTERVAL_MS);
+                    if recent {
+                        self.coalesced += 1;
+                        let due = self
+                            .coalesced_logged_ms
+                            .is_none_or(|t| now_ms.saturating_sub(t) >= COALESCED_LOG_INTERVAL_MS);
+                        if due {
+                            let line = format!(
+                                "Sparkplug: {} rebirth command(s) within {REBIRTH_MIN_INTERVAL_MS} ms of the last births answered by those",
+                                self.coalesced
+                            );
+                            self.log(LogLevel::Warn, line);
+                            self.coalesced = 0;
+                            self.coalesced_logged_ms = Some(now_ms);
+                        }
+                        continue;
+                    }
+                    self.log(LogLevel::Info, "Sparkplug: rebirth asked for (NCMD)".into());
+                    self.birth(now_ms);
                 }
                 (true, _) => {}
                 (false, _) => {
@@ -495,6 +529,7 @@ impl SparkplugNode {
     /// NBIRTH, each DBIRTH, then what was kept, flagged historical.
     fn birth(&mut self, now_ms: u64) {
         self.born = true;
+        self.last_birth_ms = Some(now_ms);
         self.next_seq = 0;
         let bd = self.bd_seq;
         // bdSeq is a UInt64 metric (3.0), the same number as the connection's will.

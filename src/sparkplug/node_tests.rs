@@ -239,7 +239,8 @@ fn a_rebirth_command_by_name_or_by_alias_births_again_with_the_same_bd_seq() {
             uuid: None,
             body: None,
         };
-        node.on_message("spBv1.0/plant/NCMD/cell-a", &payload::encode(&cmd), 3_000);
+        let at = if by_name { 3_000 } else { 4_500 };
+        node.on_message("spBv1.0/plant/NCMD/cell-a", &payload::encode(&cmd), at);
         let msgs = published(&mut node);
         assert_eq!(msgs.len(), 3, "NBIRTH and two DBIRTHs");
         assert_eq!(msgs[0].1.seq, Some(0));
@@ -404,4 +405,41 @@ fn two_components_with_one_device_id_are_refused() {
     let mut opts = options(None);
     opts.identity.group_id = "plant/1".into();
     assert!(SparkplugNode::new(opts).unwrap_err().contains("group_id"));
+}
+
+#[test]
+fn a_flood_of_rebirth_commands_is_answered_by_one_birth_a_second() {
+    let mut node = born(1);
+    let _ = node.take_effects();
+    let cmd = payload::encode(&Payload {
+        timestamp: Some(1),
+        metrics: vec![Metric {
+            name: Some(REBIRTH_METRIC.into()),
+            alias: None,
+            timestamp: None,
+            datatype: Some(DataType::Boolean as u32),
+            is_historical: None,
+            is_transient: None,
+            is_null: None,
+            value: Some(MetricValue::Boolean(true)),
+        }],
+        seq: None,
+        uuid: None,
+        body: None,
+    });
+    // 100 commands in 0.99 s after the births at 1 s: none births again.
+    for i in 0..100u64 {
+        node.on_message("spBv1.0/plant/NCMD/cell-a", &cmd, 1_000 + i * 10);
+    }
+    let effects = node.take_effects();
+    assert!(!effects
+        .iter()
+        .any(|e| matches!(e, NodeEffect::Publish { .. })));
+    let warns = effects
+        .iter()
+        .filter(|e| matches!(e, NodeEffect::Log(LogLevel::Warn, _)))
+        .count();
+    assert_eq!(warns, 1, "said once: {effects:?}");
+    node.on_message("spBv1.0/plant/NCMD/cell-a", &cmd, 2_100);
+    assert_eq!(published(&mut node).len(), 3, "a second later: the births");
 }
