@@ -39,6 +39,7 @@ pub fn setup_of(session: &Session) -> CalibrationSetup {
             .map(|c| SetupCamera {
                 name: c.name.clone(),
                 model: c.model,
+                focal_std_px: c.focal_std_px,
             })
             .collect(),
         rigs: session.rigs.clone(),

@@ -97,6 +97,8 @@ impl Default for CalibrateOptions {
 pub struct SetupCamera {
     pub name: String,
     pub model: CameraModel,
+    /// The std of fx and fy its camera file gives (px): the prior of `refine_intrinsics`.
+    pub focal_std_px: Option<[f64; 2]>,
 }
 
 /// What calibrate needs to know of the cell: the robot model, the cameras, the rigs (in the
@@ -151,6 +153,9 @@ pub struct CameraResult {
     /// With `refine_intrinsics`: the camera as refined, and each intrinsic's std
     /// ([`INTRINSIC_NAMES`] order).
     pub refined: Option<(CameraModel, Vec<f64>)>,
+    /// With `refine_intrinsics`: the prior std of each intrinsic (px) and whether it is the
+    /// camera file's (else [`DEFAULT_FOCAL_PRIOR`]).
+    pub refined_prior: Option<(Vec<f64>, bool)>,
 }
 
 /// The intrinsics `--refine-intrinsics` refines: the focal lengths (px). A refocus, a
@@ -164,9 +169,18 @@ pub const INTRINSIC_NAMES: [&str; 2] = ["fx", "fy"];
 /// The priors' standard deviations of a camera file's focal lengths ([`INTRINSIC_NAMES`]
 /// order): 2 % each, loose against what a calibration from images gives (about 0.1 %), so the
 /// session's own corners decide.
-pub fn intrinsics_prior_std(camera: &CameraModel) -> Vec<f64> {
-    vec![0.02 * camera.fx_px, 0.02 * camera.fy_px]
+pub fn intrinsics_prior_std(camera: &CameraModel, file_std_px: Option<[f64; 2]>) -> Vec<f64> {
+    match file_std_px {
+        Some([fx, fy]) => vec![fx, fy],
+        None => vec![
+            DEFAULT_FOCAL_PRIOR * camera.fx_px,
+            DEFAULT_FOCAL_PRIOR * camera.fy_px,
+        ],
+    }
 }
+
+/// The prior std of fx and fy, as a fraction of each, when the camera file gives none.
+pub const DEFAULT_FOCAL_PRIOR: f64 = 0.02;
 
 /// One accepted image: its b_from_e measured from per-image rig poses, for reports.
 #[derive(Debug, Clone)]
@@ -509,6 +523,7 @@ fn solve_jointly(
             images: mine.len(),
             base_alone,
             refined: None,
+            refined_prior: None,
         });
     }
 
@@ -542,7 +557,7 @@ fn solve_jointly(
             std: setup
                 .cameras
                 .iter()
-                .map(|c| intrinsics_prior_std(&c.model))
+                .map(|c| intrinsics_prior_std(&c.model, c.focal_std_px))
                 .collect(),
             corner_std_px: (result.rms_px / std::f64::consts::SQRT_2).max(1e-3),
         });
@@ -565,6 +580,11 @@ fn solve_jointly(
                 })?
                 .0;
             c.refined = Some((refined, std.clone()));
+            let camera = &setup.cameras[k];
+            c.refined_prior = Some((
+                intrinsics_prior_std(&camera.model, camera.focal_std_px),
+                camera.focal_std_px.is_some(),
+            ));
         }
     }
     let mut solution = bundle::solution(&result, &observations, setup.cameras.len());

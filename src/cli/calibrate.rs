@@ -182,6 +182,18 @@ fn refined_intrinsics_text(
             std[i],
         ));
     }
+    if let Some((prior, from_file)) = &cam.refined_prior {
+        let p: Vec<String> = prior.iter().map(|v| format!("{v:.3}")).collect();
+        line.push_str(&format!(
+            " (prior std {} px, {})",
+            p.join(", "),
+            if *from_file {
+                "the camera file's"
+            } else {
+                "2 %: the camera file gives none"
+            }
+        ));
+    }
     line.push('\n');
     Some(line)
 }

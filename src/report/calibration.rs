@@ -54,6 +54,10 @@ pub struct CameraJson {
 pub struct RefinedIntrinsicsJson {
     pub values: serde_json::Map<String, serde_json::Value>,
     pub std: serde_json::Map<String, serde_json::Value>,
+    /// The prior's std (px) and where it came from: `camera file` (its
+    /// `std_deviations_intrinsics`) or `default` (2 % of each).
+    pub prior_std: serde_json::Map<String, serde_json::Value>,
+    pub prior_from: &'static str,
 }
 
 /// The JSON keys of the refined intrinsics, in [`crate::calibrate::INTRINSIC_NAMES`] order.
@@ -70,9 +74,12 @@ fn refined_intrinsics_json(cam: &crate::calibrate::CameraResult) -> Option<Refin
             .map(|(k, x)| (k.to_string(), serde_json::json!(x)))
             .collect()
     };
+    let (prior, from_file) = cam.refined_prior.clone()?;
     Some(RefinedIntrinsicsJson {
         values: keyed(&values),
         std: keyed(std),
+        prior_std: keyed(&prior),
+        prior_from: if from_file { "camera file" } else { "default" },
     })
 }
 

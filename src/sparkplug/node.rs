@@ -19,7 +19,8 @@
 //!   keeps the births' values as the live ones.
 //! - **Commands.** NCMD `Node Control/Rebirth` true (by name or alias) publishes the births
 //!   again (same `bdSeq`, seq from 0); one asked for within [`REBIRTH_MIN_INTERVAL_MS`] of
-//!   the last births is answered by those (a flood of commands costs no flood of births).
+//!   the last births is answered once that interval is over, however many came (a flood of
+//!   commands costs one birth a second, and no command goes unanswered).
 //!   Other commands are refused in the log.
 
 use std::collections::VecDeque;
@@ -123,6 +124,8 @@ pub struct SparkplugNode {
     kept_dropped: u64,
     /// When the last births went out, ms; rebirth commands coalesced since the last line.
     last_birth_ms: Option<u64>,
+    /// A rebirth asked for too soon after the last births: done once the interval is over.
+    rebirth_due: bool,
     coalesced: u64,
     coalesced_logged_ms: Option<u64>,
     effects: Vec<NodeEffect>,
@@ -215,6 +218,7 @@ impl SparkplugNode {
             kept: VecDeque::new(),
             kept_dropped: 0,
             last_birth_ms: None,
+            rebirth_due: false,
             coalesced: 0,
             coalesced_logged_ms: None,
             effects: Vec::new(),
@@ -337,13 +341,14 @@ impl SparkplugNode {
                         .last_birth_ms
                         .is_some_and(|t| now_ms.saturating_sub(t) < REBIRTH_MIN_INTERVAL_MS);
                     if recent {
+                        self.rebirth_due = true;
                         self.coalesced += 1;
                         let due = self
                             .coalesced_logged_ms
                             .is_none_or(|t| now_ms.saturating_sub(t) >= COALESCED_LOG_INTERVAL_MS);
                         if due {
                             let line = format!(
-                                "Sparkplug: {} rebirth command(s) within {REBIRTH_MIN_INTERVAL_MS} ms of the last births answered by those",
+"Sparkplug: {} rebirth command(s) within {REBIRTH_MIN_INTERVAL_MS} ms of the last births: one birth follows once that interval is over",
                                 self.coalesced
                             );
                             self.log(LogLevel::Warn, line);
@@ -384,6 +389,14 @@ impl SparkplugNode {
         if let (true, Some(robot)) = (self.options.robot, &snapshot.robot) {
             let at = self.devices.len() - 1;
             self.set_current(at, 0, robot_metrics(robot.as_ref()));
+        }
+        // A rebirth asked for too soon: now, with the newest values.
+        let interval_over = self
+            .last_birth_ms
+            .is_none_or(|t| now_ms.saturating_sub(t) >= REBIRTH_MIN_INTERVAL_MS);
+        if self.rebirth_due && interval_over && self.connected && self.host_online {
+            self.log(LogLevel::Info, "Sparkplug: rebirth asked for (NCMD)".into());
+            self.birth(now_ms);
         }
         for d in 0..self.devices.len() {
             self.report_changes(d, now_ms, now_ms);
@@ -530,6 +543,7 @@ impl SparkplugNode {
     fn birth(&mut self, now_ms: u64) {
         self.born = true;
         self.last_birth_ms = Some(now_ms);
+        self.rebirth_due = false;
         self.next_seq = 0;
         let bd = self.bd_seq;
         // bdSeq is a UInt64 metric (3.0), the same number as the connection's will.

@@ -408,7 +408,7 @@ fn two_components_with_one_device_id_are_refused() {
 }
 
 #[test]
-fn a_flood_of_rebirth_commands_is_answered_by_one_birth_a_second() {
+fn a_flood_of_rebirth_commands_is_answered_by_one_birth_once_a_second_is_over() {
     let mut node = born(1);
     let _ = node.take_effects();
     let cmd = payload::encode(&Payload {
@@ -440,6 +440,17 @@ fn a_flood_of_rebirth_commands_is_answered_by_one_birth_a_second() {
         .filter(|e| matches!(e, NodeEffect::Log(LogLevel::Warn, _)))
         .count();
     assert_eq!(warns, 1, "said once: {effects:?}");
-    node.on_message("spBv1.0/plant/NCMD/cell-a", &cmd, 2_100);
-    assert_eq!(published(&mut node).len(), 3, "a second later: the births");
+    node.update(&cell(("ok", 0.2)), 1_995);
+    assert!(
+        published(&mut node).is_empty(),
+        "not before the second is over"
+    );
+    node.update(&cell(("ok", 0.2)), 2_000);
+    assert_eq!(
+        published(&mut node).len(),
+        3,
+        "then one birth answers them all"
+    );
+    node.update(&cell(("ok", 0.2)), 3_500);
+    assert!(published(&mut node).is_empty(), "and only one");
 }

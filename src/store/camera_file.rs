@@ -18,6 +18,19 @@ pub fn read(path: &Path) -> Result<CameraModel, VisionError> {
     CameraModel::from_yaml_str(&text, path)
 }
 
+/// [`read`], and the std of fx and fy (px) the file gives (`std_deviations_intrinsics`, as
+/// `cellwatch camera calibrate` and OpenCV's calibration write it), if any.
+pub fn read_with_focal_std(path: &Path) -> Result<(CameraModel, Option<[f64; 2]>), VisionError> {
+    let text = super::read_file::read_text(path).map_err(|source| VisionError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok((
+        CameraModel::from_yaml_str(&text, path)?,
+        CameraModel::focal_std_from_yaml_str(&text, path)?,
+    ))
+}
+
 /// Writes `camera` as OpenCV FileStorage YAML, whole or not at all.
 pub fn write(path: &Path, camera: &CameraModel) -> Result<(), VisionError> {
     super::atomic_file::write_atomically(path, camera.to_yaml_string().as_bytes()).map_err(

@@ -60,6 +60,8 @@ pub struct SessionCamera {
     /// The intrinsics file, relative to the session directory.
     pub intrinsics_file: PathBuf,
     pub model: CameraModel,
+    /// The std of fx and fy the file gives (px), if it gives them.
+    pub focal_std_px: Option<[f64; 2]>,
 }
 
 /// One image of the session with the joint readings of its pose.
@@ -200,11 +202,13 @@ impl Session {
                 return Err(invalid(format!("two cameras are named '{name}'")));
             }
             let intrinsics_file = PathBuf::from(&c.intrinsics);
-            let model = super::camera_file::read(&dir.join(&intrinsics_file))?;
+            let (model, focal_std_px) =
+                super::camera_file::read_with_focal_std(&dir.join(&intrinsics_file))?;
             cameras.push(SessionCamera {
                 name,
                 intrinsics_file,
                 model,
+                focal_std_px,
             });
         }
 

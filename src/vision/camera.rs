@@ -369,6 +369,38 @@ impl CameraModel {
             .map_err(|e| err(strip(&e)))
     }
 
+    /// The std of fx and fy (px) a calibration wrote into the file
+    /// (`std_deviations_intrinsics`, OpenCV's order fx, fy, cx, cy, ...), if it has them;
+    /// `path` only names the file in error messages.
+    pub fn focal_std_from_yaml_str(
+        text: &str,
+        path: &Path,
+    ) -> Result<Option<[f64; 2]>, VisionError> {
+        let err = |message: String| VisionError::CameraFile {
+            path: path.to_path_buf(),
+            message,
+        };
+        let doc = parse_file_storage(text).map_err(err)?;
+        match doc.iter().find(|e| e.key == "std_deviations_intrinsics") {
+            None => Ok(None),
+            Some(Entry {
+                value: Value::Matrix { data, .. },
+                line,
+                ..
+            }) => match data.as_slice() {
+                [fx, fy, ..] if fx.is_finite() && fy.is_finite() && *fx > 0.0 && *fy > 0.0 => {
+                    Ok(Some([*fx, *fy]))
+                }
+                _ => Err(err(format!(
+                    "line {line}: std_deviations_intrinsics must start with the positive std of fx and fy (px), got {data:?}"
+                ))),
+            },
+            Some(Entry { line, .. }) => Err(err(format!(
+                "line {line}: std_deviations_intrinsics is not an !!opencv-matrix"
+            ))),
+        }
+    }
+
     /// The camera as OpenCV FileStorage YAML, the way `cv::FileStorage` writes it.
     pub fn to_yaml_string(&self) -> String {
         let fmt = |v: f64| format!("{v:e}");
@@ -585,6 +617,33 @@ fn parse_file_storage(text: &str) -> Result<Vec<Entry>, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_focal_std_of_a_camera_file_is_read_when_it_gives_one() {
+        let cam =
+            CameraModel::new(1280, 720, 900.0, 901.0, 640.0, 360.0, Distortion::none()).unwrap();
+        let path = Path::new("camera.yaml");
+        let plain = cam.to_yaml_string();
+        assert_eq!(
+            CameraModel::focal_std_from_yaml_str(&plain, path).unwrap(),
+            None
+        );
+        let with = format!(
+            "{plain}std_deviations_intrinsics: !!opencv-matrix\n   rows: 4\n   cols: 1\n   dt: d\n   data: [ 0.25, 0.3, 0.1, 0.1 ]\n"
+        );
+        assert_eq!(
+            CameraModel::focal_std_from_yaml_str(&with, path).unwrap(),
+            Some([0.25, 0.3])
+        );
+        let bad = with.replace("0.25, 0.3", "-1.0, 0.3");
+        let e = CameraModel::focal_std_from_yaml_str(&bad, path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("std_deviations_intrinsics") && e.contains("camera.yaml"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn undistort_inverts_distort() {

@@ -642,4 +642,31 @@ fn refining_the_focal_lengths_recovers_a_camera_file_one_percent_off() {
         fixed_right.base_mm,
         refined_right.base_mm
     );
+    // The camera file's own std is the prior when it gives one: a file 1 % off that claims
+    // 0.005 % holds the refinement near its wrong value (the file is believed, as asked); one
+    // that claims 0.05 % (about what a calibration of 15 views gives) is outweighed by the
+    // session's 40 poses; one that claims 2 % lets it go to the truth like the default.
+    for (claimed, recovers) in [(0.00005, Some(false)), (0.0005, None), (0.02, Some(true))] {
+        let mut claiming = wrong.clone();
+        for c in &mut claiming.cameras {
+            c.focal_std_px = Some([claimed * c.model.fx_px, claimed * c.model.fy_px]);
+        }
+        let c = calibrate_session(&claiming, &refining, &mut |_, _| {}).unwrap();
+        let (model, _) = c.cameras[0].refined.as_ref().expect("refined");
+        let (prior, from_file) = c.cameras[0].refined_prior.clone().expect("a prior");
+        assert!(from_file);
+        assert!((prior[0] - claimed * 1.01 * true_fx).abs() < 1e-6 * true_fx);
+        let off = (model.fx_px - true_fx).abs() / true_fx;
+        eprintln!(
+            "fx 1 % off, file claims {:.3} % | refined fx {:.3} px ({:.3} % off)",
+            100.0 * claimed,
+            model.fx_px,
+            100.0 * off
+        );
+        match recovers {
+            Some(true) => assert!(off < 0.001, "{off}"),
+            Some(false) => assert!(off > 0.008, "a tight prior should hold: {off}"),
+            None => assert!(off < 0.01, "between the file and the truth: {off}"),
+        }
+    }
 }
