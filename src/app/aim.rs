@@ -1,20 +1,24 @@
 //! `cellwatch aim`: the camera and the live view alone, for aiming and focusing at
-//! commissioning. No MQTT, no state directory, no decisions: each frame goes through the frame
-//! pipeline, and every second a block of lines says per rig how many markers were seen, their
-//! size in px, how sharp their edges are (the 10-90 % rise across the marker's outer edge,
-//! px: smaller is sharper; about 1 px is in focus) and how well the view fixes the rig's
-//! position (`vision::uncertainty::pose_sigma`, mm).
+//! commissioning. No MQTT and not the configured state directory: each frame goes through the
+//! appliance's frame work and monitor on a scratch store (as `check-config --watch`), and
+//! every second a block of lines says per rig how many markers were seen, their size in px,
+//! how sharp their edges are (the 10-90 % rise across the marker's outer edge, px: smaller is
+//! sharper; about 1 px is in focus) and how well the view fixes the rig's position
+//! (`vision::uncertainty::pose_sigma`, mm), then per component what `check-config --watch`
+//! says of it so far: the smallest move and turn its views can tell (`min_detectable`, once it
+//! has had a reference for 10 s) against its thresholds.
 //!
-//! Must not touch: the state directory, the broker, the monitor.
+//! Must not touch: the configured state directory, the broker.
 
 use std::time::Instant;
 
-use crate::app::run::open_source;
+use crate::app::run::{open_source, FrameWork, LoopClock, RunError};
 use crate::app::service::StopSignal;
+use crate::app::watch_check::{scratch_appliance, seen_now, verdict, ComponentWatch, ScratchState};
 use crate::capture::sim::SharedJoints;
 use crate::config::run::RunConfig;
 use crate::vision::uncertainty::pose_sigma;
-use crate::vision::{CameraModel, FrameObservation, FramePipeline, GreyImage, Rig, VisionError};
+use crate::vision::{CameraModel, FrameObservation, GreyImage, Rig, VisionError};
 use crate::web::live::{AimRow, FrameTimes, LiveFeed};
 
 /// How often a block of lines is printed, s.
@@ -28,6 +32,15 @@ pub enum AimError {
     /// The camera could not be opened, or failed.
     #[error("{0}")]
     Camera(String),
+}
+
+impl From<RunError> for AimError {
+    fn from(e: RunError) -> Self {
+        match e {
+            RunError::Vision(v) => AimError::Vision(v),
+            other => AimError::Camera(other.to_string()),
+        }
+    }
 }
 
 /// How aiming ended.
@@ -231,6 +244,31 @@ fn report(
     *start = Instant::now();
 }
 
+/// Each component's verdict so far, as `check-config --watch` words it.
+fn component_lines(
+    config: &RunConfig,
+    app: &crate::app::appliance::Appliance,
+    views: &[usize],
+    seconds: f64,
+) -> Vec<String> {
+    let monitor = app.core().monitor();
+    config
+        .components
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let watch = ComponentWatch {
+                name: c.spec.name.clone(),
+                threshold_mm: c.spec.threshold_mm,
+                threshold_deg: c.spec.threshold_deg,
+                views: views[i],
+                state: monitor.state(i),
+            };
+            verdict(&watch, seconds).1
+        })
+        .collect()
+}
+
 /// Aims until a stop signal, the end of a finite source, or `max_frames` frames; `line`
 /// takes each printed line (the CLI puts them on stderr as they come).
 pub fn aim(
@@ -239,7 +277,11 @@ pub fn aim(
     stop: &StopSignal,
     line: &mut dyn FnMut(&str),
 ) -> Result<AimSummary, AimError> {
-    let mut pipeline = FramePipeline::new(*config.camera.model(), config.rig_list())?;
+    let mut work = FrameWork::new(config)?;
+    let scratch = ScratchState::create("aim")?;
+    let mut app = scratch_appliance(config, &scratch)?;
+    let mut clock = LoopClock::new(config);
+    let mut views = vec![0usize; config.components.len()];
     let live = match crate::app::live_view::start(config, "aim") {
         Ok(Some(live)) => {
             line(&format!("live view on {}", live.url()));
@@ -285,13 +327,21 @@ pub fn aim(
             l.view.note_capture_ms(t0.elapsed().as_secs_f64() * 1e3);
         }
         let t1 = Instant::now();
-        let observation = match pipeline.process_tracked(&frame.image) {
-            Ok(o) => o,
-            Err(e) => {
+        let now = clock.at_frame(frame.index);
+        match work.frame(&mut app, &frame.image, now) {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => {
                 line(&format!("bad frame: {}: {e}", frame.origin));
                 continue;
             }
-        };
+            Err(e) => return Err(AimError::Camera(format!("the scratch store: {e}"))),
+        }
+        for (i, n) in views.iter_mut().enumerate() {
+            if seen_now(&app, i, now.monitor_s) {
+                *n += 1;
+            }
+        }
+        let observation = work.pipeline().observation();
         let vision_ms = t1.elapsed().as_secs_f64() * 1e3;
         frames += 1;
         interval_frames += 1;
@@ -320,6 +370,9 @@ pub fn aim(
                 &mut interval_frames,
                 &mut interval_start,
             );
+            for l in component_lines(config, &app, &views, started.elapsed().as_secs_f64()) {
+                line(&format!("  component {l}"));
+            }
         }
     };
     if interval_frames > 0 {
@@ -332,6 +385,9 @@ pub fn aim(
             &mut interval_frames,
             &mut interval_start,
         );
+        for l in component_lines(config, &app, &views, started.elapsed().as_secs_f64()) {
+            line(&format!("  component {l}"));
+        }
     }
     Ok(AimSummary { frames, ended })
 }

@@ -39,8 +39,30 @@ pub struct WatchReport {
     pub components: Vec<ComponentWatch>,
 }
 
-/// A scratch state directory, removed when dropped.
-struct ScratchState(PathBuf);
+/// A scratch state directory under the system's temp directory, removed when dropped: the
+/// monitor's store for a watch that must leave the configured `state_dir` alone.
+pub(crate) struct ScratchState(PathBuf);
+
+impl ScratchState {
+    /// A new, empty one named by `tag` and the process id.
+    pub(crate) fn create(tag: &str) -> Result<ScratchState, RunError> {
+        let scratch = ScratchState(
+            std::env::temp_dir().join(format!("cellwatch-{tag}-{}", std::process::id())),
+        );
+        let _ = std::fs::remove_dir_all(&scratch.0);
+        std::fs::create_dir_all(&scratch.0).map_err(|e| {
+            RunError::Setup(format!(
+                "a scratch state directory {}: {e}",
+                scratch.0.display()
+            ))
+        })?;
+        Ok(scratch)
+    }
+
+    pub(crate) fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+}
 
 impl Drop for ScratchState {
     fn drop(&mut self) {
@@ -48,22 +70,30 @@ impl Drop for ScratchState {
     }
 }
 
+/// The appliance on a scratch store, with no broker and no periodic state renewals: the
+/// monitor of a watch (`check-config --watch`, `aim`).
+pub(crate) fn scratch_appliance(
+    config: &RunConfig,
+    scratch: &ScratchState,
+) -> Result<Appliance, RunError> {
+    let mut options = appliance_options(config);
+    options.state_interval_s = 1e9;
+    Ok(Appliance::open(scratch.path(), options, None, None)?)
+}
+
+/// Whether component `index`'s view in the frame at `monitor_s` was usable.
+pub(crate) fn seen_now(app: &Appliance, index: usize, monitor_s: f64) -> bool {
+    app.core()
+        .monitor()
+        .state(index)
+        .is_some_and(|s| s.last_seen_s == Some(monitor_s))
+}
+
 /// Watches the configured camera for `seconds` on the monitor's clock (a rendered cell's or a
 /// recording's own timing, a live camera's monotonic clock).
 pub fn watch(config: &RunConfig, seconds: f64) -> Result<WatchReport, RunError> {
-    let scratch = ScratchState(
-        std::env::temp_dir().join(format!("cellwatch-check-config-{}", std::process::id())),
-    );
-    let _ = std::fs::remove_dir_all(&scratch.0);
-    std::fs::create_dir_all(&scratch.0).map_err(|e| {
-        RunError::Setup(format!(
-            "a scratch state directory {}: {e}",
-            scratch.0.display()
-        ))
-    })?;
-    let mut options = appliance_options(config);
-    options.state_interval_s = 1e9;
-    let mut app = Appliance::open(&scratch.0, options, None, None)?;
+    let scratch = ScratchState::create("check-config")?;
+    let mut app = scratch_appliance(config, &scratch)?;
     let mut work = FrameWork::new(config)?;
     let camera = |e: crate::capture::CaptureError| RunError::Setup(format!("the camera: {e}"));
     let mut source = open_source(config, &SharedJoints::new()).map_err(camera)?;
@@ -80,12 +110,8 @@ pub fn watch(config: &RunConfig, seconds: f64) -> Result<WatchReport, RunError> 
             return Err(RunError::Setup(format!("{}: {e}", frame.origin)));
         }
         frames += 1;
-        let monitor = app.core().monitor();
         for (i, n) in views.iter_mut().enumerate() {
-            if monitor
-                .state(i)
-                .is_some_and(|s| s.last_seen_s == Some(now.monitor_s))
-            {
+            if seen_now(&app, i, now.monitor_s) {
                 *n += 1;
             }
         }

@@ -508,6 +508,32 @@ fn check_config_watch_says_which_thresholds_the_views_can_hold() {
         "the configured state_dir was written"
     );
 
+    // `aim` on the same frames says the same of each component, as it goes.
+    let out =
+        crate::support::cellwatch(&["aim", "--config", path.to_str().unwrap(), "--frames", "81"]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    let aim_a = log
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("  component fixture-a: "))
+        .unwrap_or_else(|| panic!("no component line in:\n{log}"));
+    eprintln!("aim: {aim_a}");
+    let aim_mm: f64 = aim_a
+        .split("tells a move of ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("{aim_a}"));
+    assert!(
+        (aim_mm - told_mm).abs() <= 0.1 * told_mm,
+        "aim tells {aim_mm} mm, check-config --watch {told_mm} mm"
+    );
+    assert!(
+        !dir.join("state").exists(),
+        "aim wrote the configured state_dir"
+    );
+
     // A measure config (no device_id) has no components to watch.
     let measure = dir.join("measure.toml");
     std::fs::write(&measure, "rigs = \"rigs.toml\"\n").unwrap();

@@ -574,6 +574,7 @@ fn aim_prints_per_rig_figures_serves_the_view_and_stops_on_sigterm_or_after_n_fr
         " px, edge ",
         " px, position std ",
         "  fixture-b: not seen",
+        "  component fixture-a: ",
     ] {
         assert!(log.contains(needle), "{needle:?} not in:\n{log}");
     }
