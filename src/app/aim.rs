@@ -19,7 +19,7 @@ use crate::capture::sim::SharedJoints;
 use crate::config::run::RunConfig;
 use crate::vision::uncertainty::pose_sigma;
 use crate::vision::{CameraModel, FrameObservation, GreyImage, Rig, VisionError};
-use crate::web::live::{AimRow, FrameTimes, LiveFeed};
+use crate::web::live::AimRow;
 
 /// How often a block of lines is printed, s.
 pub const REPORT_EVERY_S: f64 = 1.0;
@@ -293,7 +293,10 @@ pub fn aim(
             None
         }
     };
-    let mut feed = live.as_ref().map(|l| LiveFeed::new(l.view.clone()));
+    // The frame work feeds the view as in `run`: the frame, the usable views and the states.
+    if let Some(l) = &live {
+        work.attach_live(l.view.clone());
+    }
     if let Some(l) = &live {
         l.view.update_status(|s| s.state = "aiming".into());
     }
@@ -326,7 +329,6 @@ pub fn aim(
         if let Some(l) = &live {
             l.view.note_capture_ms(t0.elapsed().as_secs_f64() * 1e3);
         }
-        let t1 = Instant::now();
         let now = clock.at_frame(frame.index);
         match work.frame(&mut app, &frame.image, now) {
             Ok(Ok(_)) => {}
@@ -342,23 +344,8 @@ pub fn aim(
             }
         }
         let observation = work.pipeline().observation();
-        let vision_ms = t1.elapsed().as_secs_f64() * 1e3;
         frames += 1;
         interval_frames += 1;
-        if let Some(feed) = feed.as_mut() {
-            feed.offer(
-                &frame.image,
-                observation,
-                frame.index,
-                frame.index as f64 / config.camera.fps(),
-                FrameTimes {
-                    vision_ms,
-                    decide_ms: 0.0,
-                },
-                |rig| observation.pose_of(rig).is_some_and(|p| !p.ambiguous),
-                |_| None,
-            );
-        }
         add(&mut sums, &camera, rigs, &frame.image, observation);
         if interval_start.elapsed().as_secs_f64() >= REPORT_EVERY_S {
             report(

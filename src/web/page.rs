@@ -161,7 +161,7 @@ fn over(value: &Value, threshold: &Value, digits: usize) -> String {
 
 fn live(state: &Value) -> String {
     let mut h = String::from("<div id=\"live\">");
-    h.push_str("<h2>Components</h2><table><tr><th>component</th><th>status</th><th>mm / limit</th><th>deg / limit</th><th>noise mm</th><th>views</th></tr>");
+    h.push_str("<h2>Components</h2><table><tr><th>component</th><th>status</th><th>mm / limit</th><th>deg / limit</th><th>noise mm</th><th>tells mm</th><th>views</th></tr>");
     for c in state["components"].as_array().into_iter().flatten() {
         let class = status_class(c);
         let status = match class {
@@ -180,19 +180,20 @@ fn live(state: &Value) -> String {
         };
         h.push_str(&format!(
             "<tr><td>{}</td><td class=\"{class}\"><span class=\"dot\"></span>{status}{seen}</td>\
-             <td class=\"n\">{} / {}</td><td class=\"n\">{} / {}</td><td class=\"n\">{}</td><td class=\"n\">{}</td></tr>",
+             <td class=\"n\">{} / {}</td><td class=\"n\">{} / {}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td></tr>",
             text(&c["name"]),
             over(&c["distance_mm"], &c["threshold_mm"], 3),
             fixed(&c["threshold_mm"], 2),
             over(&c["angle_deg"], &c["threshold_deg"], 3),
             fixed(&c["threshold_deg"], 2),
-            fixed(&c["noise_mm"], 4),
+            fixed(&c["noise_mm"], 3),
+            fixed(&c["min_detectable_mm"], 3),
             text(&c["views"]),
         ));
     }
     let w = &state["world"];
     h.push_str(&format!(
-        "<tr><td>{}</td><td>{}</td><td colspan=\"4\"></td></tr></table>",
+        "<tr><td>{}</td><td>{}</td><td colspan=\"5\"></td></tr></table>",
         if w["rig"] == "world" {
             "world".to_string()
         } else {

@@ -89,6 +89,12 @@ pub fn state_json(view: &LiveView) -> Value {
                     "angle_deg": state.map_or(Value::Null, |s| round(s.angle_deg, 3)),
                     "threshold_deg": num(c.threshold_deg),
                     "noise_mm": state.map_or(Value::Null, |s| round(s.noise_mm, 4)),
+                    "min_detectable_mm": state
+                        .and_then(|s| s.min_detectable_mm)
+                        .map_or(Value::Null, |v| round(v, 3)),
+                    "min_detectable_deg": state
+                        .and_then(|s| s.min_detectable_deg)
+                        .map_or(Value::Null, |v| round(v, 3)),
                     "views": state.map_or(0, |s| s.views),
                     "in_view": in_view,
                     "usable": f.usable.get(c.rig_index).copied().unwrap_or(false),
