@@ -14,13 +14,27 @@ use crate::support::scratch_dir;
 pub const MOSQUITTO: &str = "/usr/sbin/mosquitto";
 pub const MOSQUITTO_SUB: &str = "/usr/bin/mosquitto_sub";
 
-/// A free loopback TCP port.
+/// A free loopback TCP port for a server the test starts later (a broker, a web view).
+///
+/// Taken below the kernel's ephemeral range (32768-60999 on Debian), so no `bind(0)` and no
+/// outgoing connection elsewhere on the machine can be handed the same port between this call
+/// and the server's bind; and each port once per test process, so two tests running in
+/// parallel never get the same one. A port something else already holds is skipped.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    use std::sync::atomic::{AtomicU32, Ordering};
+    const FIRST: u32 = 20000;
+    const SPAN: u32 = 12000;
+    static CALLS: AtomicU32 = AtomicU32::new(0);
+    // Offset by pid, so two test processes side by side start far apart.
+    let offset = (std::process::id() % 40) * 300;
+    for _ in 0..SPAN {
+        let n = CALLS.fetch_add(1, Ordering::SeqCst);
+        let port = (FIRST + (offset + n) % SPAN) as u16;
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
+    panic!("no free loopback port in {FIRST}..{}", FIRST + SPAN);
 }
 
 /// A test CA, and a server certificate for 127.0.0.1/localhost signed by it.
@@ -212,17 +226,23 @@ impl Broker {
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {MOSQUITTO}: {e}"));
         self.child = Some(child);
-        let deadline = Instant::now() + Duration::from_secs(10);
+        // Ready when *this* mosquitto says it runs (its log is appended across restarts) and
+        // the port answers: a connect alone could reach another server on the port while this
+        // broker is about to fail its bind.
+        let runs_before = self.log().matches(" running").count();
+        let deadline = Instant::now() + Duration::from_secs(30);
         loop {
-            if TcpStream::connect(("127.0.0.1", self.port)).is_ok() {
-                return;
-            }
             if let Ok(Some(status)) = self.child.as_mut().unwrap().try_wait() {
                 panic!("mosquitto exited ({status}): {}", self.log());
             }
+            if self.log().matches(" running").count() > runs_before
+                && TcpStream::connect(("127.0.0.1", self.port)).is_ok()
+            {
+                return;
+            }
             assert!(
                 Instant::now() < deadline,
-                "mosquitto did not listen on port {} within 10 s: {}",
+                "mosquitto did not listen on port {} within 30 s: {}",
                 self.port,
                 self.log()
             );
@@ -300,6 +320,58 @@ impl Subscriber {
             "the MQTT tests need mosquitto_sub at {MOSQUITTO_SUB}: install the Debian package \
              `mosquitto-clients` (scripts/deps.sh lists it)"
         );
+        let received = Arc::new(Mutex::new(Vec::new()));
+        let (child, stderr) = Subscriber::spawn(port, filter, client_id, &received);
+        let mut sub = Subscriber { child, received };
+        let mut stderr = vec![stderr];
+        // Ready once a message on its own readiness topic comes through. A mosquitto_sub that
+        // gave up (it does not retry a refused connect) is started again until the deadline.
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = sub.child.try_wait() {
+                let (child, err) = Subscriber::spawn(port, filter, client_id, &sub.received);
+                sub.child = child;
+                stderr.push(err);
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let _ = Command::new("/usr/bin/mosquitto_pub")
+                .args([
+                    "-h",
+                    "127.0.0.1",
+                    "-p",
+                    &port.to_string(),
+                    "-t",
+                    "cellwatch-test/subscriber-ready",
+                    "-m",
+                    "ready",
+                ])
+                .stderr(Stdio::null())
+                .status();
+            if sub
+                .wait_for(
+                    |r| r.topic == "cellwatch-test/subscriber-ready",
+                    Duration::from_millis(300),
+                )
+                .is_some()
+            {
+                return sub;
+            }
+        }
+        let said: Vec<String> = stderr.iter().map(|e| e.lock().unwrap().clone()).collect();
+        panic!(
+            "mosquitto_sub did not subscribe on port {port} within 30 s ({} start(s)); it said: {:?}",
+            said.len(),
+            said
+        );
+    }
+
+    /// Starts one mosquitto_sub whose messages go to `received`; its stderr is collected.
+    fn spawn(
+        port: u16,
+        filter: &str,
+        client_id: Option<&str>,
+        received: &Arc<Mutex<Vec<Received>>>,
+    ) -> (Child, Arc<Mutex<String>>) {
         let mut child = Command::new(MOSQUITTO_SUB)
             .args([
                 "-h",
@@ -319,15 +391,17 @@ impl Subscriber {
                 None => vec![],
             })
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .expect("start mosquitto_sub");
         let stdout = child.stdout.take().unwrap();
-        let received = Arc::new(Mutex::new(Vec::new()));
+        let mut stderr = child.stderr.take().unwrap();
+        let said = Arc::new(Mutex::new(String::new()));
+        let said_sink = said.clone();
         let sink = received.clone();
         // Named for scripts/cpu-quota.sh --outside: the independent client is not the box.
-        let reader = std::thread::Builder::new().name("mosquitto-sub".into());
-        reader
+        std::thread::Builder::new()
+            .name("mosquitto-sub".into())
             .spawn(move || {
                 for line in BufReader::new(stdout).lines() {
                     let Ok(line) = line else { break };
@@ -344,33 +418,15 @@ impl Subscriber {
                 }
             })
             .expect("the subscriber's reader thread");
-        let sub = Subscriber { child, received };
-        // Ready once a message on its own readiness topic comes through.
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < deadline {
-            let _ = Command::new("/usr/bin/mosquitto_pub")
-                .args([
-                    "-h",
-                    "127.0.0.1",
-                    "-p",
-                    &port.to_string(),
-                    "-t",
-                    "cellwatch-test/subscriber-ready",
-                    "-m",
-                    "ready",
-                ])
-                .status();
-            if sub
-                .wait_for(
-                    |r| r.topic == "cellwatch-test/subscriber-ready",
-                    Duration::from_millis(300),
-                )
-                .is_some()
-            {
-                return sub;
-            }
-        }
-        panic!("mosquitto_sub did not subscribe within 10 s");
+        std::thread::Builder::new()
+            .name("mosquitto-sub".into())
+            .spawn(move || {
+                let mut text = String::new();
+                let _ = std::io::Read::read_to_string(&mut stderr, &mut text);
+                *said_sink.lock().unwrap() = text;
+            })
+            .expect("the subscriber's stderr thread");
+        (child, said)
     }
 
     /// Everything received so far, readiness pings left out.
@@ -408,5 +464,45 @@ impl Drop for Subscriber {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// The helpers' own guarantees, which every MQTT test leans on.
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_subscriber_started_while_its_broker_is_down_subscribes_once_it_is_back() {
+        let mut broker = Broker::start("subscriber_before_broker");
+        broker.stop();
+        let port = broker.port;
+        let waiting = std::thread::spawn(move || Subscriber::start(port, "helpers/#"));
+        std::thread::sleep(Duration::from_millis(1500));
+        broker.restart();
+        let sub = waiting
+            .join()
+            .expect("the subscriber comes up with the broker");
+        let sent = Command::new("/usr/bin/mosquitto_pub")
+            .args(["-h", "127.0.0.1", "-p", &port.to_string()])
+            .args(["-q", "1", "-t", "helpers/one", "-m", "1"])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+        assert!(sub
+            .wait_for(|r| r.topic == "helpers/one", Duration::from_secs(10))
+            .is_some());
+    }
+
+    #[test]
+    fn ports_handed_out_are_distinct_and_outside_the_ephemeral_range() {
+        let ports: Vec<u16> = (0..50).map(|_| free_port()).collect();
+        let mut unique = ports.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), ports.len(), "{ports:?}");
+        assert!(
+            ports.iter().all(|p| (20000..32000).contains(p)),
+            "{ports:?}"
+        );
     }
 }
