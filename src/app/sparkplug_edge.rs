@@ -31,6 +31,8 @@ pub struct SparkplugEdge {
     bd_seq_file: PathBuf,
     /// Refused publishes since the last line said so (a full queue is said once, not per message).
     refused: u64,
+    /// The cell as last handed to the node, refilled in place by [`SparkplugEdge::update`].
+    snapshot: CellSnapshot,
 }
 
 impl std::fmt::Debug for SparkplugEdge {
@@ -120,20 +122,26 @@ impl SparkplugEdge {
             first_bd_seq,
             bd_seq_file,
             refused: 0,
+            snapshot: CellSnapshot::default(),
         })
     }
 
-    /// The cell as the core sees it now.
+    /// The cell as the core sees it now. Called after every step of the frame loop: the
+    /// snapshot is refilled in place and the node compares before it copies, so a steady
+    /// frame allocates nothing (tests/it/steady_state.rs counts it).
     pub fn update(&mut self, core: &ApplianceCore, unix_s: f64) {
         let (state, fault) = core.state();
-        let snapshot = CellSnapshot {
-            state,
-            fault,
-            calibration_id: core.calibration().map(|c| c.id.clone()),
-            components: core.component_payloads(),
-            robot: core.robot_payload(),
-        };
-        self.node.update(&snapshot, ms(unix_s));
+        let cell = &mut self.snapshot;
+        cell.state = state;
+        cell.fault = fault;
+        let calibration_id = core.calibration().map(|c| c.id.as_str());
+        if cell.calibration_id.as_deref() != calibration_id {
+            cell.calibration_id = calibration_id.map(str::to_string);
+        }
+        cell.components.clear();
+        cell.components.extend(core.component_figures());
+        cell.robot = core.robot_figures();
+        self.node.update(&self.snapshot, ms(unix_s));
         self.carry_out();
     }
 

@@ -13,7 +13,9 @@
 use super::{ApplianceCore, CoreError, Effect, LogLevel, Now, Publish, Qos};
 use crate::calibrate::record::CalibrationRecord;
 use crate::publish::discovery::{discovery_messages, Watched};
-use crate::publish::{rfc3339, ComponentStatePayload, RobotStatePayload, StatsPayload};
+use crate::publish::{
+    rfc3339, ComponentFigures, ComponentStatePayload, RobotFigures, RobotStatePayload, StatsPayload,
+};
 
 /// What the MQTT link reports.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -284,39 +286,28 @@ impl ApplianceCore {
         self.publish_json(topic, &payload, true);
     }
 
-    /// Each component's state as `…/component/<name>/state` says it now (None while the
-    /// monitor has none), in config order: what a second view of the cell (Sparkplug) shows.
-    pub fn component_payloads(&self) -> Vec<(String, Option<ComponentStatePayload>)> {
-        (0..self.monitor.component_count())
-            .filter_map(|i| {
-                let spec = self.monitor.spec(i)?;
-                let payload = self.monitor.state(i).map(|state| {
-                    let mut p = ComponentStatePayload::new(
-                        &state,
-                        spec.threshold_mm,
-                        spec.threshold_deg,
-                        self.now.unix_s,
-                    );
-                    p.note = self.component_note(i);
-                    p
-                });
-                Some((spec.name.clone(), payload))
-            })
-            .collect()
+    /// Each component's figures as `…/component/<name>/state` says them now (None while the
+    /// monitor has no state for it), in config order: what a second view of the cell
+    /// (Sparkplug) shows. Allocates nothing.
+    pub fn component_figures(&self) -> impl Iterator<Item = Option<ComponentFigures>> + '_ {
+        (0..self.monitor.component_count()).map(|i| {
+            let spec = self.monitor.spec(i)?;
+            let state = self.monitor.state(i)?;
+            Some(ComponentFigures::new(
+                &state,
+                spec.threshold_mm,
+                spec.threshold_deg,
+            ))
+        })
     }
 
-    /// With the robot watched: `…/robot/state` as it says it now, None before the first still
+    /// With the robot watched: `…/robot/state`'s figures now, None before the first still
     /// stop; None without a robot watch.
-    pub fn robot_payload(&self) -> Option<Option<RobotStatePayload>> {
+    pub fn robot_figures(&self) -> Option<Option<RobotFigures>> {
         let options = self.options.robot_watch.as_ref()?;
         Some(self.robot.as_ref().and_then(|watch| {
             (watch.state().stops > 0).then(|| {
-                RobotStatePayload::new(
-                    watch.state(),
-                    options.threshold_mm,
-                    options.threshold_deg,
-                    self.now.unix_s,
-                )
+                RobotFigures::new(watch.state(), options.threshold_mm, options.threshold_deg)
             })
         }))
     }

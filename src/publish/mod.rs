@@ -91,9 +91,11 @@ pub struct StatePayload {
     pub ts: String,
 }
 
-/// `…/component/<name>/state`.
-#[derive(Debug, Clone, Serialize, PartialEq)]
-pub struct ComponentStatePayload {
+/// A component's figures as `…/component/<name>/state` says them (rounded to 0.1 µm and
+/// 0.0001°), without the note and the time. `Copy`: the Sparkplug devices take them every
+/// frame without allocating.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct ComponentFigures {
     pub status: &'static str,
     pub offset_mm: [f64; 3],
     pub distance_mm: f64,
@@ -107,17 +109,12 @@ pub struct ComponentStatePayload {
     pub threshold_mm: f64,
     pub threshold_deg: f64,
     pub has_reference: bool,
-    /// Why the component has no reference yet once it has been in view long enough to have
-    /// one, or why its threshold gives false alarms (absent otherwise).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub note: Option<String>,
-    pub ts: String,
 }
 
-impl ComponentStatePayload {
-    pub fn new(state: &ComponentState, threshold_mm: f64, threshold_deg: f64, unix_s: f64) -> Self {
+impl ComponentFigures {
+    pub fn new(state: &ComponentState, threshold_mm: f64, threshold_deg: f64) -> Self {
         let r = |v: f64| (v * 1e4).round() / 1e4;
-        ComponentStatePayload {
+        ComponentFigures {
             status: state.status.as_str(),
             offset_mm: state.offset_mm.map(r),
             distance_mm: r(state.distance_mm),
@@ -129,17 +126,38 @@ impl ComponentStatePayload {
             threshold_mm,
             threshold_deg,
             has_reference: state.has_reference,
+        }
+    }
+}
+
+/// `…/component/<name>/state`: the figures, then the note and the time.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ComponentStatePayload {
+    #[serde(flatten)]
+    pub figures: ComponentFigures,
+    /// Why the component has no reference yet once it has been in view long enough to have
+    /// one, or why its threshold gives false alarms (absent otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+    pub ts: String,
+}
+
+impl ComponentStatePayload {
+    pub fn new(state: &ComponentState, threshold_mm: f64, threshold_deg: f64, unix_s: f64) -> Self {
+        ComponentStatePayload {
+            figures: ComponentFigures::new(state, threshold_mm, threshold_deg),
             note: None,
             ts: rfc3339(unix_s),
         }
     }
 }
 
-/// `…/robot/state` (retained): the robot base watched like a component
+/// `…/robot/state`'s figures: the robot base watched like a component
 /// (`crate::monitor::robot_watch`): `ok | moved`, the base shift solved from the recent still
-/// stops, the noise of one stop's tool position beside the thresholds.
-#[derive(Debug, Clone, Serialize, PartialEq)]
-pub struct RobotStatePayload {
+/// stops, the noise of one stop's tool position beside the thresholds. `Copy`, like
+/// [`ComponentFigures`].
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct RobotFigures {
     pub status: &'static str,
     pub offset_mm: [f64; 3],
     pub distance_mm: f64,
@@ -149,13 +167,12 @@ pub struct RobotStatePayload {
     pub threshold_deg: f64,
     /// Still stops the shift is solved from.
     pub stops: usize,
-    pub ts: String,
 }
 
-impl RobotStatePayload {
-    pub fn new(state: &RobotState, threshold_mm: f64, threshold_deg: f64, unix_s: f64) -> Self {
+impl RobotFigures {
+    pub fn new(state: &RobotState, threshold_mm: f64, threshold_deg: f64) -> Self {
         let r = |v: f64| (v * 1e4).round() / 1e4;
-        RobotStatePayload {
+        RobotFigures {
             status: if state.moved { "moved" } else { "ok" },
             offset_mm: state.offset_mm.map(r),
             distance_mm: r(state.distance_mm),
@@ -164,6 +181,22 @@ impl RobotStatePayload {
             threshold_mm,
             threshold_deg,
             stops: state.stops,
+        }
+    }
+}
+
+/// `…/robot/state` (retained): the figures and the time.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RobotStatePayload {
+    #[serde(flatten)]
+    pub figures: RobotFigures,
+    pub ts: String,
+}
+
+impl RobotStatePayload {
+    pub fn new(state: &RobotState, threshold_mm: f64, threshold_deg: f64, unix_s: f64) -> Self {
+        RobotStatePayload {
+            figures: RobotFigures::new(state, threshold_mm, threshold_deg),
             ts: rfc3339(unix_s),
         }
     }

@@ -12,7 +12,9 @@
 pub mod node;
 pub mod payload;
 
-use crate::publish::{ComponentStatePayload, RobotStatePayload};
+use std::borrow::Cow;
+
+use crate::publish::{ComponentFigures, RobotFigures};
 
 /// Sparkplug B's topic namespace.
 pub const NAMESPACE: &str = "spBv1.0";
@@ -84,12 +86,13 @@ impl SparkplugTopics {
     }
 }
 
-/// A metric's value as cellwatch sends it; `Null` is a metric without a value now.
+/// A metric's value as cellwatch sends it; `Null` is a metric without a value now. Text is a
+/// `Cow`: the statuses are static words, so the frame loop sets them without allocating.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Value {
     Double(f64),
     Boolean(bool),
-    Text(String),
+    Text(Cow<'static, str>),
     UInt32(u32),
     UInt64(u64),
     /// No value now, sent with `is_null` and the datatype it has when it has one.
@@ -108,144 +111,127 @@ impl Value {
             Value::Null(t) => *t,
         }
     }
+
+    /// Sets `self` to `text` (null for None), allocating only when the text changes.
+    pub fn set_text(&mut self, text: Option<&str>) {
+        match (&*self, text) {
+            (Value::Text(old), Some(new)) if old == new => {}
+            (_, Some(new)) => *self = Value::Text(Cow::Owned(new.to_string())),
+            (Value::Null(_), None) => {}
+            (_, None) => *self = Value::Null(payload::DataType::String),
+        }
+    }
 }
 
-/// What the node's metrics say, taken from the same payloads as the plain topics (so a host
-/// and a plain subscriber read the same numbers).
-#[derive(Debug, Clone, PartialEq)]
+/// What the node's metrics say, taken from the same figures as the plain topics (so a host
+/// and a plain subscriber read the same numbers). The shell refills one in place.
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct CellSnapshot {
     /// `…/state`'s `state` and `fault`.
     pub state: &'static str,
     pub fault: Option<String>,
     /// The calibration in force (`…/info`'s `calibration_id`).
     pub calibration_id: Option<String>,
-    /// Each component by name, as `…/component/<name>/state` says it; None while the
+    /// Each component in config order, as `…/component/<name>/state` says it; None while the
     /// monitor has no state for it.
-    pub components: Vec<(String, Option<ComponentStatePayload>)>,
+    pub components: Vec<Option<ComponentFigures>>,
     /// With the robot watched: `…/robot/state`, None until its first still stop.
-    pub robot: Option<Option<RobotStatePayload>>,
+    pub robot: Option<Option<RobotFigures>>,
 }
 
-/// The node-level metrics besides `bdSeq` and `Node Control/Rebirth` (interfaces 7.9).
-pub fn node_metrics(
-    s: &CellSnapshot,
-    last_event: Option<&str>,
-    camera_move_mm: f64,
-) -> Vec<(&'static str, Value)> {
-    use payload::DataType;
-    let text_or_null = |v: &Option<String>| match v {
-        Some(t) => Value::Text(t.clone()),
-        None => Value::Null(DataType::String),
-    };
-    vec![
-        ("state", Value::Text(s.state.to_string())),
-        ("fault", text_or_null(&s.fault)),
-        ("calibration_id", text_or_null(&s.calibration_id)),
-        ("camera/last_move_mm", Value::Double(camera_move_mm)),
-        (
-            "event",
-            last_event.map_or(Value::Null(DataType::String), |e| {
-                Value::Text(e.to_string())
-            }),
-        ),
-    ]
-}
-
-/// The metric names of a component device, in the order [`component_metrics`] gives them.
-pub const COMPONENT_METRICS: [&str; 13] = [
-    "status",
-    "distance_mm",
-    "angle_deg",
-    "offset_mm/x",
-    "offset_mm/y",
-    "offset_mm/z",
-    "noise_mm",
-    "noise_deg",
-    "min_detectable_mm",
-    "min_detectable_deg",
-    "threshold_mm",
-    "threshold_deg",
-    "has_reference",
+/// The node-level metrics besides `bdSeq` and `Node Control/Rebirth` (interfaces 7.9), with
+/// their datatypes; the node sets them one by one.
+pub const NODE_METRICS: [(&str, payload::DataType); 5] = [
+    ("state", payload::DataType::String),
+    ("fault", payload::DataType::String),
+    ("calibration_id", payload::DataType::String),
+    ("camera/last_move_mm", payload::DataType::Double),
+    ("event", payload::DataType::String),
 ];
+
+/// The metrics of a component device, with their datatypes, in the order
+/// [`component_metrics`] gives them.
+pub const COMPONENT_METRICS: [(&str, payload::DataType); 13] = {
+    use payload::DataType::{Boolean, Double, String};
+    [
+        ("status", String),
+        ("distance_mm", Double),
+        ("angle_deg", Double),
+        ("offset_mm/x", Double),
+        ("offset_mm/y", Double),
+        ("offset_mm/z", Double),
+        ("noise_mm", Double),
+        ("noise_deg", Double),
+        ("min_detectable_mm", Double),
+        ("min_detectable_deg", Double),
+        ("threshold_mm", Double),
+        ("threshold_deg", Double),
+        ("has_reference", Boolean),
+    ]
+};
+
+/// The metrics of the robot device, with their datatypes, in the order [`robot_metrics`]
+/// gives them.
+pub const ROBOT_METRICS: [(&str, payload::DataType); 10] = {
+    use payload::DataType::{Double, String, UInt32};
+    [
+        ("status", String),
+        ("distance_mm", Double),
+        ("angle_deg", Double),
+        ("offset_mm/x", Double),
+        ("offset_mm/y", Double),
+        ("offset_mm/z", Double),
+        ("noise_mm", Double),
+        ("threshold_mm", Double),
+        ("threshold_deg", Double),
+        ("stops", UInt32),
+    ]
+};
+
+/// Every metric of a list null, each with its datatype.
+pub fn all_null<const N: usize>(metrics: &[(&str, payload::DataType); N]) -> [Value; N] {
+    metrics.map(|(_, t)| Value::Null(t))
+}
 
 /// A component device's metrics (the component state's numbers; all null before it has one).
-pub fn component_metrics(state: Option<&ComponentStatePayload>) -> Vec<(&'static str, Value)> {
-    use payload::DataType;
+pub fn component_metrics(state: Option<&ComponentFigures>) -> [Value; 13] {
     let Some(s) = state else {
-        return COMPONENT_METRICS
-            .iter()
-            .map(|&n| {
-                let t = match n {
-                    "status" => DataType::String,
-                    "has_reference" => DataType::Boolean,
-                    _ => DataType::Double,
-                };
-                (n, Value::Null(t))
-            })
-            .collect();
+        return all_null(&COMPONENT_METRICS);
     };
-    let opt = |v: Option<f64>| v.map_or(Value::Null(DataType::Double), Value::Double);
-    vec![
-        ("status", Value::Text(s.status.to_string())),
-        ("distance_mm", Value::Double(s.distance_mm)),
-        ("angle_deg", Value::Double(s.angle_deg)),
-        ("offset_mm/x", Value::Double(s.offset_mm[0])),
-        ("offset_mm/y", Value::Double(s.offset_mm[1])),
-        ("offset_mm/z", Value::Double(s.offset_mm[2])),
-        ("noise_mm", Value::Double(s.noise_mm)),
-        ("noise_deg", Value::Double(s.noise_deg)),
-        ("min_detectable_mm", opt(s.min_detectable_mm)),
-        ("min_detectable_deg", opt(s.min_detectable_deg)),
-        ("threshold_mm", Value::Double(s.threshold_mm)),
-        ("threshold_deg", Value::Double(s.threshold_deg)),
-        ("has_reference", Value::Boolean(s.has_reference)),
+    let opt = |v: Option<f64>| v.map_or(Value::Null(payload::DataType::Double), Value::Double);
+    [
+        Value::Text(Cow::Borrowed(s.status)),
+        Value::Double(s.distance_mm),
+        Value::Double(s.angle_deg),
+        Value::Double(s.offset_mm[0]),
+        Value::Double(s.offset_mm[1]),
+        Value::Double(s.offset_mm[2]),
+        Value::Double(s.noise_mm),
+        Value::Double(s.noise_deg),
+        opt(s.min_detectable_mm),
+        opt(s.min_detectable_deg),
+        Value::Double(s.threshold_mm),
+        Value::Double(s.threshold_deg),
+        Value::Boolean(s.has_reference),
     ]
 }
 
-/// The metric names of the robot device, in the order [`robot_metrics`] gives them.
-pub const ROBOT_METRICS: [&str; 10] = [
-    "status",
-    "distance_mm",
-    "angle_deg",
-    "offset_mm/x",
-    "offset_mm/y",
-    "offset_mm/z",
-    "noise_mm",
-    "threshold_mm",
-    "threshold_deg",
-    "stops",
-];
-
 /// The robot device's metrics (all null before its first still stop).
-pub fn robot_metrics(state: Option<&RobotStatePayload>) -> Vec<(&'static str, Value)> {
-    use payload::DataType;
+pub fn robot_metrics(state: Option<&RobotFigures>) -> [Value; 10] {
     let Some(s) = state else {
-        return ROBOT_METRICS
-            .iter()
-            .map(|&n| {
-                let t = match n {
-                    "status" => DataType::String,
-                    "stops" => DataType::UInt32,
-                    _ => DataType::Double,
-                };
-                (n, Value::Null(t))
-            })
-            .collect();
+        return all_null(&ROBOT_METRICS);
     };
-    vec![
-        ("status", Value::Text(s.status.to_string())),
-        ("distance_mm", Value::Double(s.distance_mm)),
-        ("angle_deg", Value::Double(s.angle_deg)),
-        ("offset_mm/x", Value::Double(s.offset_mm[0])),
-        ("offset_mm/y", Value::Double(s.offset_mm[1])),
-        ("offset_mm/z", Value::Double(s.offset_mm[2])),
-        ("noise_mm", Value::Double(s.noise_mm)),
-        ("threshold_mm", Value::Double(s.threshold_mm)),
-        ("threshold_deg", Value::Double(s.threshold_deg)),
-        (
-            "stops",
-            Value::UInt32(u32::try_from(s.stops).unwrap_or(u32::MAX)),
-        ),
+    [
+        Value::Text(Cow::Borrowed(s.status)),
+        Value::Double(s.distance_mm),
+        Value::Double(s.angle_deg),
+        Value::Double(s.offset_mm[0]),
+        Value::Double(s.offset_mm[1]),
+        Value::Double(s.offset_mm[2]),
+        Value::Double(s.noise_mm),
+        Value::Double(s.threshold_mm),
+        Value::Double(s.threshold_deg),
+        Value::UInt32(u32::try_from(s.stops).unwrap_or(u32::MAX)),
     ]
 }
 
@@ -282,13 +268,33 @@ mod tests {
     }
 
     #[test]
-    fn a_component_without_a_state_has_every_metric_null() {
+    fn a_component_without_a_state_has_every_metric_null_with_its_datatype() {
         let m = component_metrics(None);
-        assert_eq!(m.len(), COMPONENT_METRICS.len());
-        assert!(m.iter().all(|(_, v)| matches!(v, Value::Null(_))));
-        let names: Vec<&str> = m.iter().map(|(n, _)| *n).collect();
-        assert_eq!(names, COMPONENT_METRICS);
-        let names: Vec<&str> = robot_metrics(None).iter().map(|(n, _)| *n).collect();
-        assert_eq!(names, ROBOT_METRICS);
+        assert!(m.iter().all(|v| matches!(v, Value::Null(_))));
+        let types: Vec<_> = m.iter().map(Value::data_type).collect();
+        let listed: Vec<_> = COMPONENT_METRICS.iter().map(|(_, t)| *t).collect();
+        assert_eq!(types, listed);
+        let types: Vec<_> = robot_metrics(None).iter().map(Value::data_type).collect();
+        let listed: Vec<_> = ROBOT_METRICS.iter().map(|(_, t)| *t).collect();
+        assert_eq!(types, listed);
+    }
+
+    #[test]
+    fn a_text_is_replaced_only_when_it_changes() {
+        let mut v = Value::Null(payload::DataType::String);
+        v.set_text(Some("a fault"));
+        assert_eq!(v, Value::Text("a fault".into()));
+        let before = match &v {
+            Value::Text(t) => t.as_ptr(),
+            _ => unreachable!(),
+        };
+        v.set_text(Some("a fault"));
+        let after = match &v {
+            Value::Text(t) => t.as_ptr(),
+            _ => unreachable!(),
+        };
+        assert_eq!(before, after, "the same text is kept, not made again");
+        v.set_text(None);
+        assert_eq!(v, Value::Null(payload::DataType::String));
     }
 }

@@ -27,8 +27,8 @@ use std::collections::VecDeque;
 
 use super::payload::{self, DataType, Metric, MetricValue, Payload};
 use super::{
-    component_metrics, node_metrics, robot_metrics, CellSnapshot, NodeIdentity, SparkplugTopics,
-    Value,
+    all_null, component_metrics, robot_metrics, CellSnapshot, NodeIdentity, SparkplugTopics, Value,
+    COMPONENT_METRICS, NODE_METRICS, ROBOT_METRICS,
 };
 
 /// How much a log line of the node matters (the shell maps it to its log).
@@ -131,9 +131,14 @@ pub struct SparkplugNode {
     effects: Vec<NodeEffect>,
 }
 
-/// The node's fixed metrics before [`node_metrics`]'s: their slot numbers.
+/// The node's slots: bdSeq and the rebirth flag, then [`NODE_METRICS`] in order.
 const BDSEQ_SLOT: usize = 0;
 const REBIRTH_SLOT: usize = 1;
+const STATE_SLOT: usize = 2;
+const FAULT_SLOT: usize = 3;
+const CALIBRATION_SLOT: usize = 4;
+const CAMERA_MOVE_SLOT: usize = 5;
+const EVENT_SLOT: usize = 6;
 /// Node metrics whose change is news at once (the rest wait for the data interval).
 const URGENT_NODE_METRICS: [&str; 4] = ["state", "fault", "calibration_id", "event"];
 const URGENT_DEVICE_METRICS: [&str; 2] = ["status", "has_reference"];
@@ -146,45 +151,45 @@ impl SparkplugNode {
             super::check_id("[sparkplug] primary_host_id", h)?;
         }
         let mut next_alias = 1u64;
-        let mut slots_of = |metrics: Vec<(&'static str, Value)>| -> Vec<Slot> {
-            metrics
-                .into_iter()
-                .map(|(name, current)| {
+        let mut slots_of = |names: &[&'static str], values: &[Value]| -> Vec<Slot> {
+            names
+                .iter()
+                .zip(values)
+                .map(|(&name, current)| {
                     let alias = next_alias;
                     next_alias += 1;
                     Slot {
                         name,
                         alias,
                         recorded: None,
-                        current,
+                        current: current.clone(),
                     }
                 })
                 .collect()
         };
-        let empty = CellSnapshot {
-            state: "starting",
-            fault: None,
-            calibration_id: None,
-            components: Vec::new(),
-            robot: None,
+        let names_of = |list: &[(&'static str, DataType)]| -> Vec<&'static str> {
+            list.iter().map(|(n, _)| *n).collect()
         };
-        let mut node_list = vec![
-            (BDSEQ_METRIC, Value::UInt64(0)),
-            (REBIRTH_METRIC, Value::Boolean(false)),
-        ];
-        node_list.extend(node_metrics(&empty, None, 0.0));
+        let mut node_names = vec![BDSEQ_METRIC, REBIRTH_METRIC];
+        node_names.extend(names_of(&NODE_METRICS));
+        let mut node_values = vec![Value::UInt64(0), Value::Boolean(false)];
+        node_values.extend(all_null(&NODE_METRICS));
+        node_values[STATE_SLOT] = Value::Text("starting".into());
+        node_values[CAMERA_MOVE_SLOT] = Value::Double(0.0);
         let mut devices = vec![Device {
             id: None,
-            slots: slots_of(node_list),
+            slots: slots_of(&node_names, &node_values),
             last_data_ms: None,
         }];
+        let component_names = names_of(&COMPONENT_METRICS);
+        let robot_names = names_of(&ROBOT_METRICS);
         let mut ids: Vec<String> = Vec::new();
         for name in &options.components {
             let id = super::device_id_of(name);
             ids.push(id.clone());
             devices.push(Device {
                 id: Some(id),
-                slots: slots_of(component_metrics(None)),
+                slots: slots_of(&component_names, &component_metrics(None)),
                 last_data_ms: None,
             });
         }
@@ -192,7 +197,7 @@ impl SparkplugNode {
             ids.push("robot".into());
             devices.push(Device {
                 id: Some("robot".into()),
-                slots: slots_of(robot_metrics(None)),
+                slots: slots_of(&robot_names, &robot_metrics(None)),
                 last_data_ms: None,
             });
         }
@@ -377,18 +382,23 @@ impl SparkplugNode {
 
     /// The cell now; what changed goes out (or is kept) by the rules in the module docs.
     pub fn update(&mut self, snapshot: &CellSnapshot, now_ms: u64) {
-        let (last_event, camera_mm) = self.node_event_values();
-        // bdSeq and the rebirth flag are the session's, not the cell's.
-        let node = node_metrics(snapshot, last_event.as_deref(), camera_mm);
-        self.set_current(0, REBIRTH_SLOT + 1, node);
-        for (i, (_, state)) in snapshot.components.iter().enumerate() {
+        // bdSeq, the rebirth flag, the camera's last move and the last event are the
+        // session's and the events', not the snapshot's. Nothing here allocates unless a text
+        // changed: the shell calls this after every step of the frame loop.
+        let node = &mut self.devices[0].slots;
+        node[STATE_SLOT].current.set_text(Some(snapshot.state));
+        node[FAULT_SLOT].current.set_text(snapshot.fault.as_deref());
+        node[CALIBRATION_SLOT]
+            .current
+            .set_text(snapshot.calibration_id.as_deref());
+        for (i, state) in snapshot.components.iter().enumerate() {
             if i + 1 < self.devices.len() {
-                self.set_current(i + 1, 0, component_metrics(state.as_ref()));
+                self.set_current(i + 1, component_metrics(state.as_ref()));
             }
         }
         if let (true, Some(robot)) = (self.options.robot, &snapshot.robot) {
             let at = self.devices.len() - 1;
-            self.set_current(at, 0, robot_metrics(robot.as_ref()));
+            self.set_current(at, robot_metrics(robot.as_ref()));
         }
         // A rebirth asked for too soon: now, with the newest values.
         let interval_over = self
@@ -406,11 +416,10 @@ impl SparkplugNode {
     /// An event as `…/events` says it (its JSON), `kind` its type, `distance_mm` its
     /// displacement; each goes out as its own NDATA.
     pub fn on_event(&mut self, json: &str, kind: &str, distance_mm: f64, ts_ms: u64, now_ms: u64) {
-        let event_slot = self.node_slot("event");
-        self.devices[0].slots[event_slot].current = Value::Text(json.to_string());
+        let node = &mut self.devices[0].slots;
+        node[EVENT_SLOT].current = Value::Text(json.to_string().into());
         if kind == "camera_moved" {
-            let s = self.node_slot("camera/last_move_mm");
-            self.devices[0].slots[s].current = Value::Double(distance_mm);
+            node[CAMERA_MOVE_SLOT].current = Value::Double(distance_mm);
         }
         self.report_changes(0, ts_ms.min(now_ms), now_ms);
     }
@@ -428,37 +437,12 @@ impl SparkplugNode {
         self.born = false;
     }
 
-    fn node_slot(&self, name: &str) -> usize {
-        self.devices[0]
-            .slots
-            .iter()
-            .position(|s| s.name == name)
-            .expect("the node metrics hold every name asked for")
-    }
-
-    fn node_event_values(&self) -> (Option<String>, f64) {
-        let ev = match &self.devices[0].slots[self.node_slot("event")].current {
-            Value::Text(t) => Some(t.clone()),
-            _ => None,
-        };
-        let cam = match self.devices[0].slots[self.node_slot("camera/last_move_mm")].current {
-            Value::Double(v) => v,
-            _ => 0.0,
-        };
-        (ev, cam)
-    }
-
-    fn set_current(
-        &mut self,
-        device: usize,
-        first_slot: usize,
-        metrics: Vec<(&'static str, Value)>,
-    ) {
-        for (slot, (_, v)) in self.devices[device].slots[first_slot..]
-            .iter_mut()
-            .zip(metrics)
-        {
-            slot.current = v;
+    /// A device's newest values; a value equal to the one held is left as it is.
+    fn set_current<const N: usize>(&mut self, device: usize, values: [Value; N]) {
+        for (slot, v) in self.devices[device].slots.iter_mut().zip(values) {
+            if slot.current != v {
+                slot.current = v;
+            }
         }
     }
 
@@ -474,18 +458,13 @@ impl SparkplugNode {
         } else {
             &URGENT_DEVICE_METRICS
         };
-        let changed: Vec<usize> = dev
-            .slots
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| s.recorded.as_ref() != Some(&s.current))
-            .map(|(i, _)| i)
-            .collect();
-        if changed.is_empty() {
+        // Counted in place: a frame whose numbers changed but are not due allocates nothing.
+        let changed = |s: &&Slot| s.recorded.as_ref() != Some(&s.current);
+        let mut changed_slots = dev.slots.iter().filter(changed).peekable();
+        if changed_slots.peek().is_none() {
             return;
         }
-        let urgent = changed.iter().any(|&i| {
-            let s = &dev.slots[i];
+        let urgent = changed_slots.any(|s| {
             urgent_names.contains(&s.name)
                 || matches!(
                     (&s.recorded, &s.current),
@@ -502,9 +481,12 @@ impl SparkplugNode {
         if dev.slots.iter().all(|s| s.recorded.is_none()) && !self.born {
             return;
         }
-        let metrics: Vec<(usize, Value)> = changed
+        let metrics: Vec<(usize, Value)> = dev
+            .slots
             .iter()
-            .map(|&i| (i, dev.slots[i].current.clone()))
+            .enumerate()
+            .filter(|(_, s)| changed(s))
+            .map(|(i, s)| (i, s.current.clone()))
             .collect();
         let dev = &mut self.devices[device];
         for (i, v) in &metrics {
@@ -630,7 +612,11 @@ fn metric(alias: u64, value: &Value, ts_ms: u64, historical: bool) -> Metric {
     let (datatype, value, is_null) = match value {
         Value::Double(v) => (DataType::Double, Some(MetricValue::Double(*v)), None),
         Value::Boolean(v) => (DataType::Boolean, Some(MetricValue::Boolean(*v)), None),
-        Value::Text(t) => (DataType::String, Some(MetricValue::String(t.clone())), None),
+        Value::Text(t) => (
+            DataType::String,
+            Some(MetricValue::String(t.to_string())),
+            None,
+        ),
         Value::UInt32(v) => (DataType::UInt32, Some(MetricValue::Int(*v)), None),
         Value::UInt64(v) => (DataType::UInt64, Some(MetricValue::Long(*v)), None),
         Value::Null(t) => (*t, None, Some(true)),

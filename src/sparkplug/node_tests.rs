@@ -2,7 +2,7 @@
 //! integration test `sparkplug` checks the same against an independent host, pysparkplug).
 
 use super::*;
-use crate::publish::ComponentStatePayload;
+use crate::publish::ComponentFigures;
 
 fn options(primary_host: Option<&str>) -> NodeOptions {
     NodeOptions {
@@ -18,8 +18,8 @@ fn options(primary_host: Option<&str>) -> NodeOptions {
     }
 }
 
-fn component(status: &'static str, distance_mm: f64) -> ComponentStatePayload {
-    ComponentStatePayload {
+fn component(status: &'static str, distance_mm: f64) -> ComponentFigures {
+    ComponentFigures {
         status,
         offset_mm: [distance_mm, 0.0, 0.0],
         distance_mm,
@@ -31,8 +31,6 @@ fn component(status: &'static str, distance_mm: f64) -> ComponentStatePayload {
         threshold_mm: 1.0,
         threshold_deg: 0.5,
         has_reference: true,
-        note: None,
-        ts: String::new(),
     }
 }
 
@@ -41,12 +39,29 @@ fn cell(a: (&'static str, f64)) -> CellSnapshot {
         state: "running",
         fault: None,
         calibration_id: Some("cal-1".into()),
-        components: vec![
-            ("fixture-a".into(), Some(component(a.0, a.1))),
-            ("pallet".into(), Some(component("ok", 0.1))),
-        ],
+        components: vec![Some(component(a.0, a.1)), Some(component("ok", 0.1))],
         robot: None,
     }
+}
+
+/// An NCMD asking for a rebirth, by name or by `alias`.
+fn rebirth_command(alias: Option<u64>) -> Vec<u8> {
+    payload::encode(&Payload {
+        timestamp: Some(1),
+        metrics: vec![Metric {
+            name: alias.is_none().then(|| REBIRTH_METRIC.to_string()),
+            alias,
+            timestamp: None,
+            datatype: Some(DataType::Boolean as u32),
+            is_historical: None,
+            is_transient: None,
+            is_null: None,
+            value: Some(MetricValue::Boolean(true)),
+        }],
+        seq: None,
+        uuid: None,
+        body: None,
+    })
 }
 
 /// The publishes among the effects: (topic, decoded payload).
@@ -223,24 +238,9 @@ fn a_rebirth_command_by_name_or_by_alias_births_again_with_the_same_bd_seq() {
     node.update(&cell(("moved", 2.0)), 2_000);
     let _ = published(&mut node);
     for by_name in [true, false] {
-        let cmd = Payload {
-            timestamp: Some(3_000),
-            metrics: vec![Metric {
-                name: by_name.then(|| REBIRTH_METRIC.to_string()),
-                alias: if by_name { None } else { rebirth_alias },
-                timestamp: None,
-                datatype: Some(DataType::Boolean as u32),
-                is_historical: None,
-                is_transient: None,
-                is_null: None,
-                value: Some(MetricValue::Boolean(true)),
-            }],
-            seq: None,
-            uuid: None,
-            body: None,
-        };
+        let cmd = rebirth_command(if by_name { None } else { rebirth_alias });
         let at = if by_name { 3_000 } else { 4_500 };
-        node.on_message("spBv1.0/plant/NCMD/cell-a", &payload::encode(&cmd), at);
+        node.on_message("spBv1.0/plant/NCMD/cell-a", &cmd, at);
         let msgs = published(&mut node);
         assert_eq!(msgs.len(), 3, "NBIRTH and two DBIRTHs");
         assert_eq!(msgs[0].1.seq, Some(0));
@@ -411,22 +411,7 @@ fn two_components_with_one_device_id_are_refused() {
 fn a_flood_of_rebirth_commands_is_answered_by_one_birth_once_a_second_is_over() {
     let mut node = born(1);
     let _ = node.take_effects();
-    let cmd = payload::encode(&Payload {
-        timestamp: Some(1),
-        metrics: vec![Metric {
-            name: Some(REBIRTH_METRIC.into()),
-            alias: None,
-            timestamp: None,
-            datatype: Some(DataType::Boolean as u32),
-            is_historical: None,
-            is_transient: None,
-            is_null: None,
-            value: Some(MetricValue::Boolean(true)),
-        }],
-        seq: None,
-        uuid: None,
-        body: None,
-    });
+    let cmd = rebirth_command(None);
     // 100 commands in 0.99 s after the births at 1 s: none births again.
     for i in 0..100u64 {
         node.on_message("spBv1.0/plant/NCMD/cell-a", &cmd, 1_000 + i * 10);

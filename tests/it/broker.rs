@@ -403,8 +403,11 @@ impl Subscriber {
         std::thread::Builder::new()
             .name("mosquitto-sub".into())
             .spawn(move || {
-                for line in BufReader::new(stdout).lines() {
+                // Binary payloads (Sparkplug's protobuf) are not UTF-8: read bytes, keep the
+                // topic whole and the payload lossy.
+                for line in BufReader::new(stdout).split(b'\n') {
                     let Ok(line) = line else { break };
+                    let line = String::from_utf8_lossy(&line);
                     let mut parts = line.splitn(3, '\t');
                     let (Some(r), Some(t), Some(p)) = (parts.next(), parts.next(), parts.next())
                     else {

@@ -3,16 +3,23 @@
 //! per-frame work after the frame is in hand (frame pipeline on its tracked path, the usable
 //! poses as the monitor's view, the monitor's step, the appliance's bookkeeping), on the demo
 //! cell rendered by its `sim:` scenario. The frame source is outside the count: a camera
-//! source refills its buffer, the renderer of the virtual cell draws a new image.
+//! source refills its buffer, the renderer of the virtual cell draws a new image. The second
+//! test adds a Sparkplug B edge node, born on a real broker: it is updated after every step,
+//! and its numbers change every frame (not due for an hour, they are only compared).
 
 use std::path::Path;
+use std::time::{Duration, Instant};
+
+use crate::broker::{Broker, Subscriber};
 
 use cellwatch::alloc_count::{allocations_during, CountingAllocator};
 use cellwatch::app::appliance::Appliance;
 use cellwatch::app::live_view;
 use cellwatch::app::run::{appliance_options, open_source, FrameWork};
+use cellwatch::app::sparkplug_edge::SparkplugEdge;
 use cellwatch::appliance::Now;
 use cellwatch::config::run::RunConfig;
+use cellwatch::mqtt::link::{BrokerUrl, LinkOptions};
 use cellwatch::vision::{FramePath, GreyImage};
 use cellwatch::web::live::LiveView;
 
@@ -20,8 +27,9 @@ use cellwatch::web::live::LiveView;
 static GLOBAL: CountingAllocator = CountingAllocator;
 
 /// The demo's run config without MQTT, its state in `state_dir`, its retained states renewed
-/// hourly (a renewal is a publication, which allocates its payload).
-fn demo_config(state_dir: &Path) -> RunConfig {
+/// hourly (a renewal is a publication, which allocates its payload); with `sparkplug_port`,
+/// `[mqtt]` and `[sparkplug]` on that broker, the numbers sent hourly.
+fn demo_config(state_dir: &Path, sparkplug_port: Option<u16>) -> RunConfig {
     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("demo");
     let text = std::fs::read_to_string(demo.join("run.toml")).unwrap();
     let (head, rest) = text.split_once("\n[mqtt]").unwrap();
@@ -30,23 +38,72 @@ fn demo_config(state_dir: &Path) -> RunConfig {
         "state_dir = \"../target/demo/state\"",
         &format!("state_dir = \"{}\"", state_dir.display()),
     );
-    let text = format!(
+    let mut text = format!(
         "{head}[monitor]\nstate_interval_s = 3600.0\n{}",
         monitor.replace("state_interval_s", "# state_interval_s")
     );
+    if let Some(port) = sparkplug_port {
+        text.push_str(&format!(
+            "\n[mqtt]\nurl = \"mqtt://127.0.0.1:{port}\"\n\n[sparkplug]\ngroup_id = \"plant\"\ndata_interval_s = 3600.0\n"
+        ));
+    }
     RunConfig::from_toml_str(&text, &demo.join("run.toml")).unwrap()
 }
 
 #[test]
 fn the_steady_state_frame_loop_allocates_nothing() {
+    count_the_steady_state_allocations("steady-state", None);
+}
+
+#[test]
+fn the_steady_state_frame_loop_allocates_nothing_with_a_born_sparkplug_edge_node() {
+    let broker = Broker::start("steady-state-sparkplug-broker");
+    let births = Subscriber::start(broker.port, "spBv1.0/#");
+    count_the_steady_state_allocations("steady-state-sparkplug", Some((&broker, &births)));
+}
+
+fn count_the_steady_state_allocations(name: &str, sparkplug: Option<(&Broker, &Subscriber)>) {
     // The counter sees this thread's allocations.
     let (_, one) = allocations_during(|| drop(std::hint::black_box(Vec::<u8>::with_capacity(8))));
     assert_eq!(one, 1);
 
-    let dir = crate::support::scratch_dir("steady-state");
-    let config = demo_config(&dir);
+    let dir = crate::support::scratch_dir(name);
+    let config = demo_config(&dir, sparkplug.map(|(b, _)| b.port));
     let mut app =
         Appliance::open(&config.state_dir, appliance_options(&config), None, None).unwrap();
+    if let Some((broker, births)) = sparkplug {
+        let base = LinkOptions {
+            url: BrokerUrl::parse(&broker.url()).unwrap(),
+            client_id: "steady".into(),
+            credentials: None,
+            tls: None,
+            keep_alive: Duration::from_secs(30),
+            last_will: None,
+            queue: 64,
+            drop_unsent_on_disconnect: false,
+        };
+        let sp = config.sparkplug.as_ref().unwrap();
+        app.attach_sparkplug(SparkplugEdge::start(&config, sp, &base).unwrap());
+        // Served until the births are out: from then on the node is born and compares.
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while births
+            .wait_for(
+                |r| r.topic.starts_with("spBv1.0/plant/DBIRTH/"),
+                Duration::ZERO,
+            )
+            .is_none()
+        {
+            assert!(Instant::now() < deadline, "no births within 30 s");
+            app.service_link(
+                Duration::from_millis(50),
+                Now {
+                    monitor_s: 0.0,
+                    unix_s: 1.8e9,
+                },
+            )
+            .unwrap();
+        }
+    }
     let mut work = FrameWork::new(&config).unwrap();
     // The live view's slot attached and watched (a snapshot asked for): every frame is then
     // copied into it, through reused buffers.
