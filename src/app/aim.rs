@@ -304,6 +304,7 @@ pub fn aim(
     let mut source =
         open_source(config, &joints).map_err(|e| AimError::Camera(format!("camera: {e}")))?;
     line(&format!("camera opened: {}", source.opened()));
+    clock.follow(&*source);
     let started = Instant::now();
     let (camera, rigs) = (*config.camera.model(), config.rig_list());
     let mut sums = vec![RigSums::default(); rigs.len()];

@@ -516,11 +516,12 @@ pub fn run(
     run_with_controls(config, exit_at_end, stop, None)
 }
 
-/// The clocks of the run loop: the monitor's (a recording's own timing, or the monotonic clock
-/// of a live camera) and the wall clock. A rendered cell (`sim:`) keeps its frame clock
-/// (`index / fps`) unless it shows a live robot (the robot half's joint feed): then its frames
-/// follow the robot in real time, and the stillness rule's `settle_s` and the robot's holds
-/// must be measured on one clock, the monotonic one, however fast the frames are rendered.
+/// The clocks of the run loop: the monitor's and the wall clock. The monitor's is the source's
+/// own timing (a recording's times, a rendered cell's `index / fps`) unless the source says
+/// its frames happen in real time ([`FrameSource::on_wall_clock`]: a camera, a rendered cell
+/// that shows a live robot or asks for real time): then the monotonic clock, so that the
+/// stillness rule's `settle_s` and the robot's holds are measured on one clock however fast
+/// the frames come. [`LoopClock::follow`] takes it from each source opened.
 pub(crate) struct LoopClock {
     started: Instant,
     live: bool,
@@ -547,15 +548,17 @@ impl LoopClock {
         };
         LoopClock {
             started: Instant::now(),
-            live: config.camera.source().is_live()
-                || (config.camera.is_sim() && config.robot.is_some())
-                || matches!(config.camera.source(),
-                    crate::capture::CameraSourceSpec::Sim(crate::capture::spec::SimScenario::File(p))
-                        if crate::capture::open::scenario_asks_for_real_time(p)),
+            live: false,
             fps: config.camera.fps(),
             recorded_s,
             monitor_s: 0.0,
         }
+    }
+
+    /// Takes the timing of a source just opened: its own (frame index, recorded times) or,
+    /// when its frames happen in real time, the monotonic clock.
+    pub(crate) fn follow(&mut self, source: &dyn FrameSource) {
+        self.live = source.on_wall_clock();
     }
 
     /// Now, between frames (the monitor's clock stands at the last frame's).
@@ -689,6 +692,7 @@ pub fn run_with_controls(
         let mut source = match open_source(config, &sim_joints) {
             Ok(s) => {
                 tracing::info!("camera opened: {}", s.opened());
+                clock.follow(&*s);
                 s
             }
             Err(e) => {

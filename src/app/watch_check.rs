@@ -98,6 +98,7 @@ pub fn watch(config: &RunConfig, seconds: f64) -> Result<WatchReport, RunError> 
     let camera = |e: crate::capture::CaptureError| RunError::Setup(format!("the camera: {e}"));
     let mut source = open_source(config, &SharedJoints::new()).map_err(camera)?;
     let mut clock = LoopClock::new(config);
+    clock.follow(&*source);
     let mut views = vec![0usize; config.components.len()];
     let (mut frames, mut elapsed_s) = (0usize, 0.0);
     while elapsed_s < seconds {

@@ -369,6 +369,10 @@ fn worker_gone(index: u32, frames: u64) -> LibcameraError {
 }
 
 impl FrameSource for LibcameraSource {
+    fn on_wall_clock(&self) -> bool {
+        true
+    }
+
     fn next_frame(&mut self) -> Result<Option<&Frame>, CaptureError> {
         match self.capture() {
             Ok(()) => Ok(Some(&self.frame)),

@@ -62,6 +62,14 @@ pub trait FrameSource {
     fn opened(&self) -> String {
         self.describe()
     }
+
+    /// Whether the frames happen in real time, so whoever times them uses the monotonic
+    /// clock: a camera; the measurement cell, which renders a live robot where it stands now;
+    /// a scenario that follows a live robot or asks for it (`real_time = true`). False for a
+    /// source with its own timing (a directory of images, a scenario on its frame count).
+    fn on_wall_clock(&self) -> bool {
+        false
+    }
 }
 
 impl Frame {

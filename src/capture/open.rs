@@ -146,13 +146,3 @@ fn open_libcamera(
         })
     }
 }
-
-/// Whether the `sim:` scenario file asks for the wall clock (`real_time = true`), for the run
-/// loop's clock; a file that cannot be read says no here (opening it says why).
-pub fn scenario_asks_for_real_time(path: &Path) -> bool {
-    crate::store::read_file::read_text(path)
-        .ok()
-        .and_then(|text| text.parse::<toml::Table>().ok())
-        .and_then(|t| t.get("real_time").and_then(toml::Value::as_bool))
-        .unwrap_or(false)
-}

@@ -31,6 +31,8 @@ pub struct RenderThread {
     spare: Option<Frame>,
     describe: String,
     opened: String,
+    /// The source's own answer, taken before it moved onto the thread.
+    on_wall_clock: bool,
     worker: Option<JoinHandle<()>>,
 }
 
@@ -38,6 +40,7 @@ impl RenderThread {
     /// Moves `source` onto a new render thread. Fails only when the thread cannot be started.
     pub fn spawn(source: Box<dyn FrameSource + Send>) -> Result<RenderThread, CaptureError> {
         let (describe, opened) = (source.describe(), source.opened());
+        let on_wall_clock = source.on_wall_clock();
         let (requests, inbox) = mpsc::sync_channel::<Frame>(1);
         let (outbox, replies) = mpsc::sync_channel::<Reply>(1);
         let worker = thread::Builder::new()
@@ -54,6 +57,7 @@ impl RenderThread {
             spare: Some(Frame::empty()),
             describe,
             opened,
+            on_wall_clock,
             worker: Some(worker),
         })
     }
@@ -118,6 +122,10 @@ impl FrameSource for RenderThread {
     fn opened(&self) -> String {
         self.opened.clone()
     }
+
+    fn on_wall_clock(&self) -> bool {
+        self.on_wall_clock
+    }
 }
 
 impl Drop for RenderThread {
@@ -168,6 +176,10 @@ mod tests {
         };
         let mut source = RenderThread::spawn(Box::new(inner)).unwrap();
         assert_eq!(source.describe(), "counting");
+        assert!(
+            !source.on_wall_clock(),
+            "the inner source's answer, not the thread's"
+        );
         for k in 0..3u8 {
             let f = source.next_frame().unwrap().unwrap();
             assert_eq!(f.index, k as u64);

@@ -95,6 +95,10 @@ impl ScenarioSource {
 }
 
 impl FrameSource for ScenarioSource {
+    fn on_wall_clock(&self) -> bool {
+        matches!(self.clock, SceneClock::RealTime(_))
+    }
+
     fn next_frame(&mut self) -> Result<Option<&Frame>, CaptureError> {
         let time_s = self.next_time_s();
         let ended = match self.clock {
@@ -212,7 +216,12 @@ mod tests {
         // the first (a few ms each here).
         let head = "fps = 1.0\nduration_s = 1.0\n";
         let (src, _) = source_with(true, head);
+        assert!(!src.on_wall_clock(), "not before it is asked to follow");
         let mut src = src.follow_real_time();
+        assert!(
+            src.on_wall_clock(),
+            "the run loop then times it by the monotonic clock"
+        );
         for _ in 0..3 {
             assert!(src.next_frame().unwrap().is_some());
         }
@@ -221,6 +230,7 @@ mod tests {
         // Without a robot there is no live clock to follow: the count.
         let (src, _) = source_with(false, head);
         let mut src = src.follow_real_time();
+        assert!(!src.on_wall_clock());
         assert!(src.next_frame().unwrap().is_some());
         assert!(src.next_frame().unwrap().is_none());
     }
@@ -230,6 +240,7 @@ mod tests {
         // 10 fps: frames 0..4 take at least 0.3 s, as a camera's would.
         let (src, _) = source_with(false, "fps = 10.0\nreal_time = true\n");
         let mut src = src.follow_real_time();
+        assert!(src.on_wall_clock());
         let started = Instant::now();
         for _ in 0..4 {
             assert!(src.next_frame().unwrap().is_some());

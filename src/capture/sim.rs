@@ -104,6 +104,11 @@ impl SimSource {
 }
 
 impl FrameSource for SimSource {
+    /// The robot is drawn at the joints it has now.
+    fn on_wall_clock(&self) -> bool {
+        true
+    }
+
     fn next_frame(&mut self) -> Result<Option<&Frame>, CaptureError> {
         self.joints.read_into(&mut self.q_rad);
         // Only a full joint set places the tool; anything else stands at the nominal joints

@@ -808,6 +808,10 @@ fn set_manual_exposure(dev: &Device, name: &str, us: u32) -> Result<ExposureSett
 }
 
 impl FrameSource for V4l2Source {
+    fn on_wall_clock(&self) -> bool {
+        true
+    }
+
     fn next_frame(&mut self) -> Result<Option<&Frame>, CaptureError> {
         self.capture()?;
         Ok(Some(&self.frame))

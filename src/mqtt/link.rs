@@ -12,7 +12,7 @@
 //! - a session-scoped link (`drop_unsent_on_disconnect`, Sparkplug's) forgets what was not
 //!   sent when a connection ends: a message of the old session (its `seq`) must not follow
 //!   the new session's births;
-//! - reconnects with exponential backoff (0.5 s doubling to 30 s, reset once connected), each
+//! - reconnects with exponential backoff (0.5 s doubling to 10 s, reset once connected), each
 //!   attempt and loss reported as [`LinkEvent::Disconnected`] with its reason;
 //! - [`LinkEvent::Sent`] reports the packet id of each publish in the order they were
 //!   submitted and [`LinkEvent::Acked`] the broker's acknowledgement, so the caller can remove
@@ -167,6 +167,14 @@ pub enum LinkError {
     Stopped { url: String },
 }
 
+/// The first reconnect attempt follows a lost connection after this long; each failed
+/// attempt doubles the wait up to [`RECONNECT_LONGEST`].
+const RECONNECT_FIRST: Duration = Duration::from_millis(500);
+/// The longest wait between attempts: a broker back from a restart or an outage is found
+/// within this (the alarms kept in the outbox, a Sparkplug host's births), and a long outage
+/// costs one TCP connect per interval.
+const RECONNECT_LONGEST: Duration = Duration::from_secs(10);
+
 /// Largest MQTT packet sent, bytes (mosquitto's default limit is 256 MiB).
 pub const MAX_PACKET_BYTES: usize = 256 * 1024;
 /// Largest MQTT packet received, bytes. A larger one makes the client drop the connection
@@ -264,7 +272,7 @@ impl MqttLink {
         let thread = std::thread::Builder::new()
             .name("mqtt-link".into())
             .spawn(move || {
-                let mut backoff = Backoff::new(Duration::from_millis(500), Duration::from_secs(30));
+                let mut backoff = Backoff::new(RECONNECT_FIRST, RECONNECT_LONGEST);
                 while let Ok(event) = connection.recv() {
                     if stop_thread.load(Ordering::Relaxed) {
                         // Keep driving until the disconnect has gone out, then leave.
