@@ -439,3 +439,17 @@ fn a_flood_of_rebirth_commands_is_answered_by_one_birth_once_a_second_is_over() 
     node.update(&cell(("ok", 0.2)), 3_500);
     assert!(published(&mut node).is_empty(), "and only one");
 }
+
+#[test]
+fn the_node_slots_hold_the_metrics_their_constants_name() {
+    let node = SparkplugNode::new(options(None)).unwrap();
+    let name = |slot: usize| node.devices[0].slots[slot].name;
+    assert_eq!(name(BDSEQ_SLOT), BDSEQ_METRIC);
+    assert_eq!(name(REBIRTH_SLOT), REBIRTH_METRIC);
+    assert_eq!(name(STATE_SLOT), "state");
+    assert_eq!(name(FAULT_SLOT), "fault");
+    assert_eq!(name(CALIBRATION_SLOT), "calibration_id");
+    assert_eq!(name(CAMERA_MOVE_SLOT), "camera/last_move_mm");
+    assert_eq!(name(EVENT_SLOT), "event");
+    assert_eq!(node.devices[0].slots.len(), EVENT_SLOT + 1);
+}
