@@ -217,6 +217,11 @@ impl Broker {
             .append(true)
             .open(self.dir.join("mosquitto.log"))
             .unwrap();
+        // Ready when *this* mosquitto says it runs (its log is appended across restarts; the
+        // count is taken before it starts, or a quick start would be counted as an old one) and
+        // the port answers: a connect alone could reach another server on the port while this
+        // broker is about to fail its bind.
+        let runs_before = self.log().matches(" running").count();
         let child = Command::new(MOSQUITTO)
             .arg("-c")
             .arg(&self.conf)
@@ -226,10 +231,6 @@ impl Broker {
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {MOSQUITTO}: {e}"));
         self.child = Some(child);
-        // Ready when *this* mosquitto says it runs (its log is appended across restarts) and
-        // the port answers: a connect alone could reach another server on the port while this
-        // broker is about to fail its bind.
-        let runs_before = self.log().matches(" running").count();
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             if let Ok(Some(status)) = self.child.as_mut().unwrap().try_wait() {
