@@ -371,6 +371,76 @@ impl ResponsePayload {
 mod tests {
     use super::*;
 
+    /// The keys of a JSON object, in order.
+    fn keys_of(value: &impl Serialize) -> Vec<String> {
+        match serde_json::to_value(value).unwrap() {
+            serde_json::Value::Object(map) => map.keys().cloned().collect(),
+            other => panic!("not an object: {other}"),
+        }
+    }
+
+    #[test]
+    fn the_state_payloads_keep_the_documented_key_order_around_their_figures() {
+        let state = ComponentState {
+            status: crate::monitor::Status::Moved,
+            offset_mm: [1.0, 2.0, 2.0],
+            distance_mm: 3.0,
+            angle_deg: 0.1,
+            noise_mm: 0.02,
+            noise_deg: 0.01,
+            has_reference: true,
+            last_seen_s: Some(4.0),
+            views: 5,
+            min_detectable_mm: Some(0.1),
+            min_detectable_deg: None,
+        };
+        let mut p = ComponentStatePayload::new(&state, 1.0, 0.5, 0.0);
+        p.note = Some("a note".into());
+        // docs/interfaces.md 7.3's table, in its order.
+        assert_eq!(
+            keys_of(&p),
+            [
+                "status",
+                "offset_mm",
+                "distance_mm",
+                "angle_deg",
+                "noise_mm",
+                "noise_deg",
+                "min_detectable_mm",
+                "min_detectable_deg",
+                "threshold_mm",
+                "threshold_deg",
+                "has_reference",
+                "note",
+                "ts"
+            ]
+        );
+        p.note = None;
+        assert!(!keys_of(&p).contains(&"note".to_string()));
+        let robot = RobotState {
+            moved: false,
+            offset_mm: [0.0; 3],
+            distance_mm: 0.0,
+            angle_deg: 0.0,
+            noise_mm: 0.1,
+            stops: 3,
+        };
+        assert_eq!(
+            keys_of(&RobotStatePayload::new(&robot, 1.0, 0.5, 0.0)),
+            [
+                "status",
+                "offset_mm",
+                "distance_mm",
+                "angle_deg",
+                "noise_mm",
+                "threshold_mm",
+                "threshold_deg",
+                "stops",
+                "ts"
+            ]
+        );
+    }
+
     #[test]
     fn topics_follow_the_interface_table() {
         let t = Topics::new("cellwatch/", "cell-a");
