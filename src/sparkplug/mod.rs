@@ -193,27 +193,60 @@ pub fn all_null<const N: usize>(metrics: &[(&str, payload::DataType); N]) -> [Va
     metrics.map(|(_, t)| Value::Null(t))
 }
 
+/// The first seven metrics of both devices, in [`COMPONENT_METRICS`]' and [`ROBOT_METRICS`]'
+/// order: a component and the robot base are watched alike (status, displacement, noise).
+fn displacement_metrics(
+    status: &'static str,
+    distance_mm: f64,
+    angle_deg: f64,
+    offset_mm: [f64; 3],
+    noise_mm: f64,
+) -> [Value; 7] {
+    [
+        Value::Text(Cow::Borrowed(status)),
+        Value::Double(distance_mm),
+        Value::Double(angle_deg),
+        Value::Double(offset_mm[0]),
+        Value::Double(offset_mm[1]),
+        Value::Double(offset_mm[2]),
+        Value::Double(noise_mm),
+    ]
+}
+
+/// `head` then `tail`, as the `N` metrics of a device (no heap: the frame loop calls it).
+fn joined<const H: usize, const N: usize>(
+    head: [Value; H],
+    tail: impl IntoIterator<Item = Value>,
+) -> [Value; N] {
+    let mut all = head.into_iter().chain(tail);
+    let metrics = std::array::from_fn(|_| all.next().expect("as many values as metrics"));
+    debug_assert!(all.next().is_none(), "more values than metrics");
+    metrics
+}
+
 /// A component device's metrics (the component state's numbers; all null before it has one).
 pub fn component_metrics(state: Option<&ComponentFigures>) -> [Value; 13] {
     let Some(s) = state else {
         return all_null(&COMPONENT_METRICS);
     };
     let opt = |v: Option<f64>| v.map_or(Value::Null(payload::DataType::Double), Value::Double);
-    [
-        Value::Text(Cow::Borrowed(s.status)),
-        Value::Double(s.distance_mm),
-        Value::Double(s.angle_deg),
-        Value::Double(s.offset_mm[0]),
-        Value::Double(s.offset_mm[1]),
-        Value::Double(s.offset_mm[2]),
-        Value::Double(s.noise_mm),
-        Value::Double(s.noise_deg),
-        opt(s.min_detectable_mm),
-        opt(s.min_detectable_deg),
-        Value::Double(s.threshold_mm),
-        Value::Double(s.threshold_deg),
-        Value::Boolean(s.has_reference),
-    ]
+    joined(
+        displacement_metrics(
+            s.status,
+            s.distance_mm,
+            s.angle_deg,
+            s.offset_mm,
+            s.noise_mm,
+        ),
+        [
+            Value::Double(s.noise_deg),
+            opt(s.min_detectable_mm),
+            opt(s.min_detectable_deg),
+            Value::Double(s.threshold_mm),
+            Value::Double(s.threshold_deg),
+            Value::Boolean(s.has_reference),
+        ],
+    )
 }
 
 /// The robot device's metrics (all null before its first still stop).
@@ -221,18 +254,20 @@ pub fn robot_metrics(state: Option<&RobotFigures>) -> [Value; 10] {
     let Some(s) = state else {
         return all_null(&ROBOT_METRICS);
     };
-    [
-        Value::Text(Cow::Borrowed(s.status)),
-        Value::Double(s.distance_mm),
-        Value::Double(s.angle_deg),
-        Value::Double(s.offset_mm[0]),
-        Value::Double(s.offset_mm[1]),
-        Value::Double(s.offset_mm[2]),
-        Value::Double(s.noise_mm),
-        Value::Double(s.threshold_mm),
-        Value::Double(s.threshold_deg),
-        Value::UInt32(u32::try_from(s.stops).unwrap_or(u32::MAX)),
-    ]
+    joined(
+        displacement_metrics(
+            s.status,
+            s.distance_mm,
+            s.angle_deg,
+            s.offset_mm,
+            s.noise_mm,
+        ),
+        [
+            Value::Double(s.threshold_mm),
+            Value::Double(s.threshold_deg),
+            Value::UInt32(u32::try_from(s.stops).unwrap_or(u32::MAX)),
+        ],
+    )
 }
 
 #[cfg(test)]
