@@ -560,8 +560,15 @@ pub(crate) mod tests {
             Rig::planar_grid("fixture-a", dict, 2, 2, 40.0, 10.0, 10).unwrap(),
             Rig::planar_grid("tool", dict, 2, 2, 30.0, 8.0, 20).unwrap(),
         ];
-        std::fs::write(d.join("rigs.toml"), crate::vision::rig::rigs_to_toml(&rigs)).unwrap();
-        std::fs::write(d.join("scenario.toml"), SCENARIO).unwrap();
+        // Tests sharing a directory run in parallel and each writes these files again: written
+        // beside and renamed, so a test reading them never sees one half written.
+        let write_whole = |name: &str, text: &str| {
+            let partial = d.join(format!("{name}.{:?}.partial", std::thread::current().id()));
+            std::fs::write(&partial, text).unwrap();
+            std::fs::rename(&partial, d.join(name)).unwrap();
+        };
+        write_whole("rigs.toml", &crate::vision::rig::rigs_to_toml(&rigs));
+        write_whole("scenario.toml", SCENARIO);
         d
     }
 
